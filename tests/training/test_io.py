@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from auv_torchrl.training import io
-from auv_torchrl.training.seeding import run_generators, run_seed
+ 
 
 
 def test_atomic_json_roundtrip_and_no_temp_left(tmp_path):
@@ -30,8 +30,3 @@ def test_npz_and_torch(tmp_path):
     assert torch.load(tmp_path / "ck.pt")["w"].sum() == 2
 
 
-def test_run_streams_do_not_depend_on_batch_size():
-    alone = run_generators(7, 1, first_run=3)[0]
-    among = run_generators(7, 10)[3]
-    assert torch.equal(torch.rand(5, generator=alone), torch.rand(5, generator=among))
-    assert run_seed(7, 0) != run_seed(7, 1) != run_seed(8, 0)

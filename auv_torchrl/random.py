@@ -1,0 +1,99 @@
+"""Independent random streams, one per batch element.
+
+Independent runs are a batch dimension (DESIGN.md), yet each run must draw the same numbers
+whether it runs alone or among 99 others. ``BatchedStreams`` gives every batch element its own
+``torch.Generator`` (seeded from ``(seed, element)``) and a block of uniforms drawn from it; an
+element consumes its block only when it draws, so its stream never depends on what the other
+elements do (partial resets included). Generators are touched only when a block runs out, so
+the step path has no Python loop over the batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+_RUN_STRIDE = 1_000_003
+
+
+def run_seed(seed: int, run: int) -> int:
+    """The seed of run (batch element) ``run`` of an experiment seeded with ``seed``."""
+    return (int(seed) * _RUN_STRIDE + int(run)) % (2**63 - 1)
+
+
+class BatchedStreams:
+    """Per-element uniform and normal draws for a batch of shape ``batch_shape``.
+
+    Args:
+        batch_shape: the batch (e.g. ``(N,)`` runs); ``()`` is a single stream.
+        seed: experiment seed; element ``n`` (row-major index) is seeded with ``run_seed(seed, n + first)``.
+        first: index of the first element, so a batch can be the slice ``first..first+N`` of a larger one.
+        block: uniforms pre-drawn per element and refill.
+    """
+
+    def __init__(self, batch_shape=(), seed: int = 0, *, first: int = 0, block: int = 4096,
+                 device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+        self.batch_shape = torch.Size(batch_shape)
+        self.n = math.prod(self.batch_shape)
+        self.block = int(block)
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.seed(seed, first=first)
+
+    def seed(self, seed: int, *, first: int = 0) -> None:
+        self._gens = []
+        for i in range(self.n):
+            g = torch.Generator(device="cpu")
+            g.manual_seed(run_seed(seed, first + i))
+            self._gens.append(g)
+        self._buf = torch.empty(self.n, self.block, dtype=torch.float64)
+        self._pos = torch.full((self.n,), self.block, dtype=torch.long)
+
+    def _refill(self, rows: torch.Tensor) -> None:
+        # keep the unread tail of each row, append a fresh block from the row's own generator
+        for i in rows.tolist():
+            tail = self._buf[i, self._pos[i]:].clone()
+            fresh = torch.rand(self.block - tail.numel(), generator=self._gens[i], dtype=torch.float64)
+            self._buf[i] = torch.cat([tail, fresh])
+            self._pos[i] = 0
+
+    def uniform(self, *event_shape: int, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """U(0, 1) draws of shape ``[*batch_shape, *event_shape]``.
+
+        With a boolean ``mask`` of shape ``batch_shape`` only the masked elements draw (and advance
+        their streams); the others get zeros.
+        """
+        k = math.prod(event_shape)
+        if k > self.block:
+            raise ValueError(f"uniform: event of {k} draws exceeds the block size {self.block}")
+        rows = torch.arange(self.n) if mask is None else mask.reshape(-1).nonzero().squeeze(-1).cpu()
+        out = torch.zeros(self.n, k, dtype=torch.float64)
+        if rows.numel():
+            short = rows[self._pos[rows] + k > self.block]
+            if short.numel():
+                self._refill(short)
+            idx = self._pos[rows, None] + torch.arange(k)
+            # strictly inside (0, 1) so that inverse CDFs stay finite
+            out[rows] = self._buf[rows[:, None], idx].clamp_(1e-12, 1 - 1e-12)
+            self._pos[rows] += k
+        return out.reshape(*self.batch_shape, *event_shape).to(self.device, self.dtype)
+
+    def normal(self, *event_shape: int, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Standard normal draws (inverse CDF of ``uniform``)."""
+        u = self.uniform(*event_shape, mask=mask).double()
+        z = torch.special.ndtri(u)
+        if mask is not None:
+            z = z * mask.reshape(*self.batch_shape, *([1] * len(event_shape)))
+        return z.to(self.dtype)
+
+    def state_dict(self) -> dict:
+        return {"gens": [g.get_state() for g in self._gens], "buf": self._buf.clone(), "pos": self._pos.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if len(state["gens"]) != self.n:
+            raise ValueError(f"BatchedStreams: state has {len(state['gens'])} streams, this batch has {self.n}")
+        for g, s in zip(self._gens, state["gens"]):
+            g.set_state(s)
+        self._buf.copy_(state["buf"])
+        self._pos.copy_(state["pos"])

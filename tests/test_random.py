@@ -1,0 +1,36 @@
+import torch
+
+from auv_torchrl.random import BatchedStreams, run_seed
+
+
+def test_element_stream_independent_of_batch_size_and_of_other_elements():
+    alone = BatchedStreams((1,), seed=7, first=3, block=16)
+    among = BatchedStreams((10,), seed=7, block=16)
+    mask = torch.zeros(10, dtype=torch.bool)
+    draws_alone, draws_among = [], []
+    for step in range(40):  # crosses several refills
+        draws_alone.append(alone.normal(3)[0])
+        # the other elements draw at random times: element 3 must not notice
+        mask = torch.rand(10) < 0.5
+        mask[3] = True
+        draws_among.append(among.normal(3, mask=mask)[3])
+    assert torch.equal(torch.stack(draws_alone), torch.stack(draws_among))
+
+
+def test_masked_elements_get_zero_and_shapes():
+    s = BatchedStreams((2, 3), seed=1)
+    mask = torch.tensor([[True, False, True], [False, False, True]])
+    u = s.uniform(4, mask=mask)
+    assert u.shape == (2, 3, 4)
+    assert (u[~mask] == 0).all() and ((u[mask] > 0) & (u[mask] < 1)).all()
+
+
+def test_normal_moments_and_state_roundtrip():
+    s = BatchedStreams((4,), seed=3, block=1000)
+    z = torch.cat([s.normal(100) for _ in range(50)], dim=-1)
+    assert z.mean().abs() < 0.05 and (z.std() - 1).abs() < 0.05
+    state = s.state_dict()
+    a = s.uniform(5)
+    s.load_state_dict(state)
+    assert torch.equal(a, s.uniform(5))
+    assert run_seed(7, 0) != run_seed(7, 1)
