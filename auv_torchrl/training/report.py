@@ -1,0 +1,158 @@
+"""What a recipe leaves in ``--out DIR``: ``summary.json``, ``curves.npz`` and ``report.md``
+(SPEC 6: "a machine-readable summary and a short markdown report that puts its numbers beside
+the thesis's"). Every number comes from the run; the thesis's come from the recipe (SPEC 6).
+
+``summary.json`` holds exactly ``{"recipe", "runs", "episodes", "seed", "results", "references",
+"thesis"}``; ``results[ALGO]`` holds exactly ``{"metric", "final_mean", "final_ci95",
+"episodes_to_converge", "curve_mean"}``. ``runs`` / ``episodes`` are integers when every
+algorithm ran the same budget, else ``{ALGO: int}``. ``curve_mean`` is the per-episode mean over
+runs; curves longer than ``max_curve_points`` are stored as the means of equal consecutive bins
+(the bin size is written in ``report.md``; ``curves.npz`` always holds every episode of every run).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from . import io
+from .stats import CurveSummary, summarize
+
+ALGOS = ("gpomdp", "nac", "qlearning")
+
+
+@dataclass
+class AlgoResult:
+    """One algorithm's outcome: its curves ``[runs, episodes]`` and how to read them.
+
+    Args:
+        curves: the per-episode metric of every run.
+        metric: what the metric is ("steps to goal", "return per episode").
+        lower_is_better: True for steps, False for returns.
+        thesis_final: the thesis's final level (SPEC 6), or None.
+        thesis_episodes: the thesis's episodes to reach it, or None.
+        notes: what was run when it differs from the thesis (shown in report.md).
+    """
+
+    curves: np.ndarray
+    metric: str
+    lower_is_better: bool
+    thesis_final: float | None = None
+    thesis_episodes: float | None = None
+    notes: str = ""
+    summary: CurveSummary = field(init=False)
+
+    def __post_init__(self):
+        self.curves = np.asarray(self.curves, dtype=np.float64)
+        self.summary = summarize(self.curves)
+
+
+def _bin_means(x: np.ndarray, max_points: int) -> tuple[list[float], int]:
+    size = max(1, math.ceil(x.size / max_points))
+    full = x[: x.size - x.size % size].reshape(-1, size).mean(axis=1)
+    rest = [x[x.size - x.size % size:].mean()] if x.size % size else []
+    return [float(v) for v in np.r_[full, rest]], size
+
+
+def _budget(results: Mapping[str, AlgoResult], axis: int):
+    values = {k: int(r.curves.shape[axis]) for k, r in results.items()}
+    return next(iter(values.values())) if len(set(values.values())) == 1 else values
+
+
+def build_summary(recipe: str, seed: int, results: Mapping[str, AlgoResult],
+                  references: Mapping[str, float], max_curve_points: int = 10_000) -> dict:
+    """The ``summary.json`` dict (schema in the module docstring)."""
+    bad = [k for k in results if k not in ALGOS]
+    if bad or not results:
+        raise ValueError(f"results: algorithm names must be among {ALGOS}, got {list(results)}")
+    out = {"recipe": recipe, "runs": _budget(results, 0), "episodes": _budget(results, 1),
+           "seed": int(seed), "results": {}, "references": {k: float(v) for k, v in references.items()},
+           "thesis": {}}
+    for name, r in results.items():
+        s = r.summary
+        out["results"][name] = {"metric": r.metric, "final_mean": s.final_mean, "final_ci95": s.final_ci95,
+                                "episodes_to_converge": s.episodes_to_converge,
+                                "curve_mean": _bin_means(s.mean, max_curve_points)[0]}
+        out["thesis"][name] = {"final_mean": r.thesis_final, "episodes_to_converge": r.thesis_episodes}
+    return out
+
+
+def _cmp(ours: float, theirs: float, lower_is_better: bool) -> str:
+    diff = ours - theirs
+    better = (diff < 0) == lower_is_better
+    rel = f" ({abs(diff) / abs(theirs):.0%})" if theirs else ""
+    return f"{abs(diff):.3g}{rel} {'better' if better else 'worse'}" if diff else "equal"
+
+
+def render_report(summary: dict, results: Mapping[str, AlgoResult], *, title: str,
+                  optimum: tuple[str, float] | None, figures: list[str], what_was_run: str,
+                  max_curve_points: int = 10_000) -> str:
+    """The ``report.md`` text: per algorithm our final level and episodes to converge beside the
+    thesis's and the reference optimum, each difference stated as a number."""
+    lines = [f"# {title}", "", what_was_run, ""]
+    s0 = next(iter(results.values())).summary
+    lines += [f"Final level: each run's mean over its last {s0.tail} episodes (last 10%), averaged "
+              f"over runs, with the 95% Student-t interval over runs. Episodes to converge: the first "
+              f"episode from which the mean curve, smoothed by a trailing mean of {s0.window} episodes "
+              f"(1%), stays within {s0.band:.0%} of the total improvement of the final level.", ""]
+    head = "| algorithm | runs x episodes | final (ours) | thesis final | ours vs thesis | episodes to converge (ours) | thesis episodes |"
+    if optimum:
+        head += f" {optimum[0]} | gap to {optimum[0]} |"
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, r in results.items():
+        s, th = r.summary, summary["thesis"][name]
+        row = (f"| {name} | {r.curves.shape[0]} x {r.curves.shape[1]} | {s.final_mean:.3f} +- {s.final_ci95:.3f} | "
+               f"{th['final_mean'] if th['final_mean'] is not None else 'n/a'} | "
+               f"{_cmp(s.final_mean, th['final_mean'], r.lower_is_better) if th['final_mean'] is not None else 'n/a'} | "
+               f"{s.episodes_to_converge} | {format(th['episodes_to_converge'], 'g') if th['episodes_to_converge'] is not None else 'n/a'} |")
+        if optimum:
+            row += f" {optimum[1]:.3f} | {_cmp(s.final_mean, optimum[1], r.lower_is_better)} |"
+        lines.append(row)
+    lines += ["", "## Where we differ from the thesis", ""]
+    for name, r in results.items():
+        s, th = r.summary, summary["thesis"][name]
+        msg = [f"- **{name}** ({r.metric}): final {s.final_mean:.3f} +- {s.final_ci95:.3f}"]
+        if th["final_mean"] is not None:
+            inside = abs(s.final_mean - th["final_mean"]) <= s.final_ci95
+            msg.append(f"vs the thesis's {th['final_mean']}: {_cmp(s.final_mean, th['final_mean'], r.lower_is_better)}"
+                       + (" (the thesis's value lies inside our 95% interval)" if inside else
+                          " (outside our 95% interval)"))
+        if th["episodes_to_converge"] is not None:
+            ratio = s.episodes_to_converge / th["episodes_to_converge"]
+            msg.append(f"converged after {s.episodes_to_converge} episodes vs the thesis's "
+                       f"~{th['episodes_to_converge']:g} ({ratio:.2g}x)")
+            if s.episodes_to_converge >= 0.9 * r.curves.shape[1]:
+                msg.append("near the end of our budget: the curve may still be improving")
+        if r.notes:
+            msg.append(r.notes)
+        lines.append("; ".join(msg) + ".")
+    if references := summary["references"]:
+        lines += ["", "## References (same env, same start law)", ""]
+        lines += [f"- {k}: {v:.3f}" for k, v in references.items()]
+    binned = {k: _bin_means(r.summary.mean, max_curve_points)[1] for k, r in results.items()}
+    if any(b > 1 for b in binned.values()):
+        lines += ["", "`summary.json` curve_mean bins: " +
+                  ", ".join(f"{k} {b} episodes per point" for k, b in binned.items()) + "."]
+    lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figures] + [""]
+    return "\n".join(lines)
+
+
+def write_results(out: str | os.PathLike, *, recipe: str, seed: int, results: Mapping[str, AlgoResult],
+                  references: Mapping[str, float], title: str, what_was_run: str,
+                  optimum: tuple[str, float] | None = None, figures: list[str] = (),
+                  max_curve_points: int = 10_000) -> dict:
+    """Write ``summary.json``, ``curves.npz`` (``ALGO`` -> ``[runs, episodes]``) and ``report.md``
+    into ``out`` atomically; returns the summary dict."""
+    out = Path(out)
+    summary = build_summary(recipe, seed, results, references, max_curve_points)
+    io.write_json(out / "summary.json", summary)
+    io.write_npz(out / "curves.npz", **{k: r.curves for k, r in results.items()})
+    io.write_text(out / "report.md", render_report(summary, results, title=title, optimum=optimum,
+                                                   figures=list(figures), what_was_run=what_was_run,
+                                                   max_curve_points=max_curve_points))
+    return summary
