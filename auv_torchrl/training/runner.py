@@ -1,0 +1,179 @@
+"""N independent learning runs as one batch (the thesis's "100 independent runs", 6.1-6.3).
+
+The batch is ``[runs, envs]``: run r owns ``envs`` environment copies (1 for the policy-gradient
+learners; several for tabular QL, which then feed one table per run) and its own random
+streams (``BatchedStreams`` elements ``r * envs .. r * envs + envs - 1``), so a run's curve is the
+same whether it runs alone or among 99 others. Runs move through episodes asynchronously (each
+env resets on its own when its episode ends); a run stops learning and recording once it has
+``episodes`` episodes. The step path calls the task's pure-tensor dynamics and the learner's
+tensor-level update: no TensorDict, no Python loop over runs.
+
+A *task* (episodic dynamics) provides ``max_steps``, ``n_start`` (uniforms per start state),
+``start(u[k, n_start]) -> state[k, *]`` and ``step(state, action) -> (next_state, reward,
+terminated)``. A *learner* provides ``n_uniforms`` (uniforms per action), ``act(obs, u[runs, envs, n_uniforms]) ->
+action``, ``update(obs, action, reward, next_obs, terminated, done, active)`` (one online step of
+every run whose ``active[runs]`` flag is set; ``done`` ends the transition's episode) and
+``state_dict`` / ``load_state_dict``. The state is the observation (fully observed benchmarks).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import torch
+from tqdm.auto import tqdm
+
+from ..random import BatchedStreams
+from .io import save_torch
+
+METRICS = ("steps", "return")
+
+
+class Task(Protocol):
+    max_steps: int
+    n_start: int
+
+    def start(self, u: torch.Tensor) -> torch.Tensor: ...
+
+    def step(self, state: torch.Tensor, action: torch.Tensor): ...
+
+
+class Learner(Protocol):
+    n_uniforms: int
+
+    def act(self, obs: torch.Tensor, u: torch.Tensor) -> torch.Tensor: ...
+
+    def update(self, obs, action, reward, next_obs, terminated, done, active) -> None: ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
+@dataclass
+class RunResult:
+    """Per-episode metric of every run, ``[runs, episodes]`` (float64), and the batched steps taken."""
+
+    curves: torch.Tensor
+    steps: int
+    finished: bool
+
+
+class BatchedRunner:
+    """Runs ``runs`` independent learners (one batch) until each has ``episodes`` episodes.
+
+    Args:
+        task: the episodic dynamics (see the module docstring).
+        learner: the batched learner; its batch is ``[runs, envs]``.
+        runs: independent runs; ``first_run``: index of the first (run r of a larger experiment
+            is ``runs=1, first_run=r``).
+        episodes: episodes per run (summed over the run's envs).
+        seed: experiment seed; run r's streams are seeded from ``(seed, r * envs + m)``.
+        envs: env copies per run.
+        metric: ``"steps"`` (episode length, 6.1) or ``"return"`` (summed reward, 6.3).
+        block: batched steps whose action uniforms are drawn at once (speed only; every run
+            draws the same amount per step, so the streams stay per-run).
+    """
+
+    def __init__(self, task: Task, learner: Learner, *, runs: int, episodes: int, seed: int = 0,
+                 envs: int = 1, first_run: int = 0, metric: str = "steps", block: int = 256):
+        for name, v in (("runs", runs), ("episodes", episodes), ("envs", envs), ("block", block)):
+            if int(v) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {v}")
+        if metric not in METRICS:
+            raise ValueError(f"metric: must be one of {METRICS}, got {metric!r}")
+        if block * learner.n_uniforms > 4096:
+            raise ValueError(f"block: {block} steps x {learner.n_uniforms} uniforms exceed the stream block 4096")
+        self.task, self.learner = task, learner
+        self.runs, self.episodes, self.envs, self.metric, self.block = runs, episodes, envs, metric, block
+        self.seed, self.first_run = seed, first_run
+        self.streams = BatchedStreams((runs, envs), seed, first=first_run * envs)
+        shape = (runs, envs)
+        first = self._starts(torch.ones(shape, dtype=torch.bool))
+        self.obs = first.reshape(*shape, *first.shape[1:])
+        self.ep_len = torch.zeros(shape, dtype=torch.long)
+        self.ep_ret = torch.zeros(shape, dtype=torch.float64)
+        self.ep_count = torch.zeros(runs, dtype=torch.long)
+        self.curves = torch.full((runs, episodes), float("nan"), dtype=torch.float64)
+        self.step_count = 0
+        self._u = None
+
+    def _starts(self, mask: torch.Tensor) -> torch.Tensor:
+        u = self.streams.uniform(self.task.n_start, mask=mask)
+        return self.task.start(u[mask])
+
+    def _state(self) -> dict:
+        return {"learner": self.learner.state_dict(), "streams": self.streams.state_dict(),
+                "obs": self.obs, "ep_len": self.ep_len, "ep_ret": self.ep_ret, "ep_count": self.ep_count,
+                "curves": self.curves, "step_count": self.step_count, "u": self._u,
+                "config": self._config()}
+
+    def _config(self) -> dict:
+        return {"runs": self.runs, "episodes": self.episodes, "envs": self.envs, "seed": self.seed,
+                "first_run": self.first_run, "metric": self.metric, "block": self.block}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Checkpoint everything the continuation depends on (learner, envs, streams, curves)."""
+        return save_torch(path, self._state())
+
+    def load(self, path: str | os.PathLike) -> None:
+        """Restore a checkpoint written by ``save`` for the same configuration."""
+        state = torch.load(path, weights_only=False)
+        if state["config"] != self._config():
+            raise ValueError(f"checkpoint {path}: configuration {state['config']} differs from {self._config()}")
+        self.learner.load_state_dict(state["learner"])
+        self.streams.load_state_dict(state["streams"])
+        for k in ("obs", "ep_len", "ep_ret", "ep_count", "curves"):
+            setattr(self, k, state[k].clone())
+        self.step_count, self._u = state["step_count"], state["u"]
+
+    def run(self, *, checkpoint: str | os.PathLike | None = None, checkpoint_every: int = 50_000,
+            resume: bool = False, until_step: int | None = None, progress: bool | str = False) -> RunResult:
+        """Step until every run has its episodes (or ``until_step`` batched steps, e.g. to split a
+        long run over sessions), checkpointing to ``checkpoint`` every ``checkpoint_every``
+        batched steps and at the end; ``resume`` continues from an existing checkpoint, bit for bit."""
+        if resume and checkpoint is not None and Path(checkpoint).exists():
+            self.load(checkpoint)
+        task, learner, E, M = self.task, self.learner, self.episodes, self.envs
+        active = self.ep_count < E
+        bar = tqdm(total=self.runs * E, initial=int(self.ep_count.sum()), disable=not progress,
+                   desc=progress if isinstance(progress, str) else None, unit="ep", mininterval=1.0)
+        try:
+            while bool(active.any()) and (until_step is None or self.step_count < until_step):
+                k = self.step_count % self.block
+                if k == 0:
+                    self._u = self.streams.uniform(self.block, learner.n_uniforms)
+                obs = self.obs
+                action = learner.act(obs, self._u[:, :, k])
+                next_obs, reward, terminated = task.step(obs, action)
+                self.ep_len += 1
+                self.ep_ret += reward
+                done = terminated | (self.ep_len >= task.max_steps)
+                learner.update(obs, action, reward, next_obs, terminated, done, active)
+                self.step_count += 1
+                if bool(done.any()):
+                    value = self.ep_len if self.metric == "steps" else self.ep_ret
+                    # episodes ending together in one run take consecutive slots in env order
+                    slot = self.ep_count[:, None] + done.cumsum(1) - 1
+                    keep = done & (slot < E) & active[:, None]
+                    r, m = keep.nonzero(as_tuple=True)
+                    self.curves[r, slot[r, m]] = value[r, m].double()
+                    new = keep.sum(1)
+                    self.ep_count += new
+                    bar.update(int(new.sum()))
+                    next_obs = next_obs.clone()
+                    next_obs[done] = self._starts(done)
+                    self.ep_len[done] = 0
+                    self.ep_ret[done] = 0.0
+                    active = self.ep_count < E
+                self.obs = next_obs
+                if checkpoint is not None and self.step_count % checkpoint_every == 0:
+                    self.save(checkpoint)
+        finally:
+            bar.close()
+        if checkpoint is not None:
+            self.save(checkpoint)
+        return RunResult(self.curves.clone(), self.step_count, not bool(active.any()))
