@@ -1,0 +1,51 @@
+"""Shared pieces of the ensemble convention (DESIGN.md): batched linear maps, input checks, init."""
+
+from __future__ import annotations
+
+import torch
+
+from auv_torchrl.random import BatchedStreams
+
+
+def check_input(x: torch.Tensor, in_features: int, batch_shape: torch.Size, name: str = "observation") -> None:
+    """Raise ``ValueError`` unless ``x`` is ``[*batch_shape, *extra, in_features]`` and finite."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    nb = len(batch_shape)
+    if x.dim() < nb + 1 or x.shape[-1] != in_features or x.shape[:nb] != batch_shape:
+        raise ValueError(
+            f"{name}: expected shape [{', '.join(map(str, batch_shape))}{', ' if nb else ''}..., {in_features}], "
+            f"got {list(x.shape)}")
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name}: contains NaN or inf")
+
+
+def batched_linear(x: torch.Tensor, weight: torch.Tensor, batch_ndim: int) -> torch.Tensor:
+    """``x [*B, *extra, in] @ weight[*B, out, in]^T -> [*B, *extra, out]``, run n's weights on run n's inputs."""
+    if batch_ndim == 0:
+        return x @ weight.mT
+    lead, extra = x.shape[:batch_ndim], x.shape[batch_ndim:-1]
+    y = x.reshape(*lead, -1, x.shape[-1]) @ weight.mT
+    return y.reshape(*lead, *extra, weight.shape[-2])
+
+
+def init_uniform_(param: torch.Tensor, bound: float, batch_shape: torch.Size,
+                  streams: BatchedStreams | None = None) -> None:
+    """Fill ``param`` with U(-bound, bound); with ``streams`` each run draws from its own stream,
+    so run n's initial parameters do not depend on how many runs share the batch."""
+    with torch.no_grad():
+        if streams is None:
+            param.uniform_(-bound, bound)
+            return
+        if streams.batch_shape != batch_shape:
+            raise ValueError(f"streams: batch shape {tuple(streams.batch_shape)} differs from the module's "
+                             f"{tuple(batch_shape)}")
+        u = streams.uniform(*param.shape[len(batch_shape):])
+        param.copy_((2 * u - 1).to(param) * bound)
+
+
+def check_streams(streams: BatchedStreams, shape: torch.Size) -> None:
+    """Exploration noise is drawn per batch element: the streams must cover ``obs.shape[:-1]``."""
+    if streams.batch_shape != shape:
+        raise ValueError(f"streams: batch shape {tuple(streams.batch_shape)} differs from the observations' "
+                         f"batch {tuple(shape)}")

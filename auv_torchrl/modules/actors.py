@@ -1,0 +1,63 @@
+"""The thesis's policies as TorchRL actors: read ``"observation"``, write ``"action"`` and ``"action_log_prob"``."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from auv_torchrl.random import BatchedStreams
+
+
+class PolicyActor(TensorDictModuleBase):
+    """TensorDict actor around a policy (``SoftmaxHead``, ``GaussianHead``, ``LinearGaussian``).
+
+    Under ``ExplorationType.RANDOM`` (a collector's default) or no exploration context it samples,
+    from ``streams`` when given (per-run ``BatchedStreams`` whose batch shape is the observations'
+    batch, DESIGN.md) or else from torch's global generator; under MODE / MEAN / DETERMINISTIC it
+    takes the policy's mode (mean or argmax). ``action_log_prob`` is summed over the action dims.
+    ``get_dist(td)`` returns the torch distribution (batch shape ``[*B]``), as ``ProbabilisticActor``
+    does, so ``GPOMDPLoss`` / ``NACLoss`` take either.
+
+    Example:
+        >>> from auv_torchrl.modules import LinearGaussian, PolicyActor
+        >>> actor = PolicyActor(LinearGaussian(4, 1, sigma2=0.1, batch_shape=(100,)))
+        >>> td = actor(TensorDict({"observation": torch.zeros(100, 4)}, [100]))
+        >>> td["action"].shape, td["action_log_prob"].shape
+        (torch.Size([100, 1]), torch.Size([100]))
+    """
+
+    def __init__(self, policy: nn.Module, in_keys: NestedKey | list = "observation",
+                 out_keys: tuple = ("action", "action_log_prob"), streams: BatchedStreams | None = None):
+        super().__init__()
+        self.policy = policy
+        self.in_keys = [in_keys] if isinstance(in_keys, (str, tuple)) else list(in_keys)
+        if len(self.in_keys) != 1:
+            raise ValueError(f"in_keys: expected one observation key, got {self.in_keys}")
+        self.out_keys = list(out_keys)
+        if len(self.out_keys) != 2:
+            raise ValueError(f"out_keys: expected (action key, log-prob key), got {self.out_keys}")
+        self.streams = streams
+        self.batch_shape = torch.Size(getattr(policy, "batch_shape", ()))
+
+    def get_dist(self, tensordict: TensorDictBase) -> torch.distributions.Distribution:
+        return self.policy.dist(self._obs(tensordict))
+
+    def _obs(self, tensordict: TensorDictBase) -> torch.Tensor:
+        key = self.in_keys[0]
+        if key not in tensordict.keys(include_nested=True):
+            raise ValueError(f"{key}: missing from the tensordict")
+        return tensordict.get(key)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = self._obs(tensordict)
+        if exploration_type() in (None, ExplorationType.RANDOM):
+            action = self.policy.sample(obs, self.streams)
+        else:
+            action = self.policy.mode(obs)
+        tensordict.set(self.out_keys[0], action)
+        tensordict.set(self.out_keys[1], self.policy.log_prob(obs, action))
+        return tensordict

@@ -1,0 +1,186 @@
+"""Policies of 3.4-3.5 against independent truths: thesis parameter counts, scipy's linear
+interpolator, eq. 6.3, autograd, and the ensemble convention (per-run gradients)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.interpolate import RegularGridInterpolator
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from auv_torchrl.modules import (ANN, BarycentricInterpolator, GaussianHead, LinearGaussian, PolicyActor,
+                                 QuadraticFeatures, SoftmaxHead, uniform_mesh)
+from auv_torchrl.random import BatchedStreams
+
+
+def n_params(m):
+    return sum(p.numel() for p in m.parameters())
+
+
+def test_thesis_parameter_counts():
+    assert n_params(ANN(2, 10, 3)) == 50          # 6.1.3
+    assert n_params(ANN(4, 3, 2)) == 18           # 6.2
+    assert n_params(BarycentricInterpolator(uniform_mesh([-1, -2], [1, 2]))) == 121   # 3.4.2, 10 divisions
+    assert n_params(ANN(2, 10, 3, bias=True)) == 50 + 13
+
+
+def random_mesh(rng, n_dims):
+    return [np.sort(rng.uniform(-2, 2, size=rng.integers(2, 7))) for _ in range(n_dims)]
+
+
+@pytest.mark.parametrize("n_dims", [1, 2, 3])
+def test_barycentric_matches_scipy_on_random_nonuniform_meshes(n_dims):
+    rng = np.random.default_rng(n_dims)
+    for _ in range(5):
+        grid = random_mesh(rng, n_dims)
+        if any(len(np.unique(g)) < len(g) for g in grid):
+            continue
+        values = rng.normal(size=[len(g) for g in grid] + [2])
+        interp = BarycentricInterpolator([torch.tensor(g) for g in grid], out_features=2, dtype=torch.float64)
+        with torch.no_grad():
+            interp.values.copy_(torch.tensor(values))
+        pts = rng.uniform(-3, 3, size=(200, n_dims))          # many fall outside the mesh
+        lo, hi = np.array([g[0] for g in grid]), np.array([g[-1] for g in grid])
+        truth = RegularGridInterpolator(grid, values, method="linear")(np.clip(pts, lo, hi))
+        got = interp(torch.tensor(pts)).detach().numpy()
+        np.testing.assert_allclose(got, truth, rtol=1e-10, atol=1e-10)
+
+
+def test_barycentric_gradient_is_the_barycentric_coordinates():
+    grid = [torch.tensor([-1.0, -0.2, 0.5, 2.0], dtype=torch.float64), torch.tensor([0.0, 1.0, 3.0], dtype=torch.float64),
+            torch.tensor([-5.0, 5.0], dtype=torch.float64)]
+    interp = BarycentricInterpolator(grid, dtype=torch.float64)
+    mesh = torch.stack(torch.meshgrid(*grid, indexing="ij"), -1)       # node coordinates xi_i
+    s = torch.tensor([0.1, 2.2, -1.3], dtype=torch.float64)
+    (grad,) = torch.autograd.grad(interp(s).sum(), interp.values)
+    p = grad[..., 0]
+    assert (p >= 0).all() and torch.isclose(p.sum(), torch.tensor(1.0, dtype=torch.float64))
+    assert int((p > 0).sum()) == 2 ** 3
+    torch.testing.assert_close((p.unsqueeze(-1) * mesh).sum((0, 1, 2)), s)    # s = sum_i p(s|xi_i) xi_i (eq. 3.6)
+    flat, weight = interp.coordinates(s)
+    torch.testing.assert_close(p.reshape(-1)[flat], weight)
+
+
+def test_quadratic_features_follow_the_thesis_order():
+    x = torch.tensor([2.0, 3.0, 5.0, 7.0])
+    x1, x2, x3, x4 = x
+    cartpole = torch.stack([x1 * x1, x1 * x2, x1 * x3, x1 * x4, x2 * x2, x2 * x3, x2 * x4, x3 * x3, x3 * x4, x4 * x4,
+                            torch.tensor(1.0)])                                   # 6.3.3
+    torch.testing.assert_close(QuadraticFeatures(4)(x), cartpole)
+    torch.testing.assert_close(QuadraticFeatures(2)(x[:2]), torch.stack([x1 * x1, x1 * x2, x2 * x2, torch.tensor(1.0)]))  # 6.4.2
+    assert QuadraticFeatures(4).out_features == 11 and QuadraticFeatures(3, constant=False).out_features == 6
+
+
+def test_softmax_head_is_eq_6_3_over_a_tanh_network():
+    net = ANN(2, 10, 3)
+    obs = torch.randn(8, 2)
+    o = torch.tanh(obs @ net.W1.T) @ net.W2.T                           # fig. 9: tanh hidden, linear outputs
+    probs = torch.exp(o) / torch.exp(o).sum(-1, keepdim=True)
+    torch.testing.assert_close(SoftmaxHead(net).dist(obs).probs, probs)
+
+
+def policies(batch_shape):
+    torch.manual_seed(1)
+    mesh = uniform_mesh([-1, -1], [1, 1], divisions=4)
+    return {
+        "softmax_ann": SoftmaxHead(ANN(2, 5, 3, batch_shape=batch_shape)),
+        "gaussian_ann": GaussianHead(ANN(2, 4, 2, bias=True, batch_shape=batch_shape), sigma2=0.2, learn_sigma=True),
+        "linear_gaussian": LinearGaussian(2, 2, learn_sigma=True, batch_shape=batch_shape),
+        "barycentric": GaussianHead(BarycentricInterpolator(mesh, 2, batch_shape=batch_shape, init_bound=1.0)),
+    }
+
+
+@pytest.mark.parametrize("name", ["softmax_ann", "gaussian_ann", "linear_gaussian", "barycentric"])
+def test_ensemble_per_run_gradients_equal_each_run_alone(name):
+    n = 3
+    batched = policies((n,))[name]
+    obs = torch.randn(n, 6, 2)
+    action = batched.sample(obs)
+    batched.log_prob(obs, action).sum().backward()
+    for r in range(n):
+        alone = policies(())[name]
+        alone.load_state_dict({k: v[r] if k in dict(batched.named_parameters()) else v
+                               for k, v in batched.state_dict().items()})
+        alone.log_prob(obs[r], action[r]).sum().backward()
+        for (k, pb), (_, pa) in zip(batched.named_parameters(), alone.named_parameters()):
+            torch.testing.assert_close(pb.grad[r], pa.grad, msg=f"{name}.{k} run {r}")
+
+
+@pytest.mark.parametrize("learn_sigma", [False, True])
+def test_linear_gaussian_analytic_score_matches_autograd(learn_sigma):
+    pol = LinearGaussian(3, 2, sigma2=0.3, learn_sigma=learn_sigma, batch_shape=(4,), dtype=torch.float64)
+    obs = torch.randn(4, 3, dtype=torch.float64)
+    action = pol.sample(obs)
+    lp = pol.log_prob(obs, action)
+    grads = torch.autograd.grad(lp.sum(), list(pol.parameters()))
+    lp2, scores = pol.log_prob_and_score(obs, action)
+    torch.testing.assert_close(lp2, lp.detach())
+    for g, s in zip(grads, scores):
+        torch.testing.assert_close(s, g)
+
+
+def test_learned_sigma_is_eq_3_5_and_starts_at_sigma2():
+    pol = LinearGaussian(4, 1, sigma2=0.1, learn_sigma=True)
+    torch.testing.assert_close(pol.sigma() ** 2, torch.tensor([0.1]))
+    with torch.no_grad():
+        pol.eta.fill_(0.7)
+    torch.testing.assert_close(pol.sigma(), torch.tensor([0.1 + 1 / (1 + math.exp(0.7))]))
+
+
+def test_stream_sampling_is_per_run_and_matches_the_distribution():
+    big = LinearGaussian(2, 1, sigma2=0.1, batch_shape=(5,))
+    obs = torch.randn(5, 2)
+    a_big = big.sample(obs, BatchedStreams((5,), seed=7))
+    alone = LinearGaussian(2, 1, sigma2=0.1, batch_shape=(1,))
+    with torch.no_grad():
+        alone.mean.K.copy_(big.mean.K[3:4])
+    a_alone = alone.sample(obs[3:4], BatchedStreams((1,), seed=7, first=3))
+    torch.testing.assert_close(a_alone, a_big[3:4])                       # run 3 alone == run 3 among 5
+    # sample moments of many draws: mean Kx, variance sigma^2 (z-scores under 5)
+    many = LinearGaussian(2, 1, sigma2=0.1, batch_shape=(20000,))
+    with torch.no_grad():
+        many.mean.K.copy_(big.mean.K[:1].expand(20000, 1, 2))
+    x = obs[:1].expand(20000, 2)
+    a = many.sample(x, BatchedStreams((20000,), seed=1)).double()
+    mu = float((big.mean.K[0] @ obs[0]).item())
+    assert abs(a.mean() - mu) / math.sqrt(0.1 / 20000) < 5
+    assert abs(a.var() - 0.1) / (0.1 * math.sqrt(2 / 20000)) < 5
+    softmax = SoftmaxHead(ANN(2, 5, 3, batch_shape=(20000,)))
+    with torch.no_grad():
+        softmax.net.W1.copy_(softmax.net.W1[:1].expand_as(softmax.net.W1))
+        softmax.net.W2.copy_(softmax.net.W2[:1].expand_as(softmax.net.W2))
+    acts = softmax.sample(x, BatchedStreams((20000,), seed=2))
+    p = softmax.dist(x).probs[0].detach().double()
+    freq = torch.bincount(acts, minlength=3).double() / 20000
+    assert ((freq - p).abs() / (p * (1 - p) / 20000).sqrt()).max() < 5
+
+
+def test_actor_writes_action_and_log_prob_and_mode_when_deterministic():
+    pol = LinearGaussian(4, 1, batch_shape=(3,))
+    actor = PolicyActor(pol, streams=BatchedStreams((3,), seed=0))
+    td = TensorDict({"observation": torch.randn(3, 4)}, [3])
+    out = actor(td.clone())
+    assert out["action"].shape == (3, 1) and out["action_log_prob"].shape == (3,)
+    torch.testing.assert_close(out["action_log_prob"], pol.log_prob(td["observation"], out["action"]))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        det = actor(td.clone())
+    torch.testing.assert_close(det["action"], pol.mean(td["observation"]))
+    assert isinstance(actor.get_dist(td), torch.distributions.Independent)
+
+
+def test_bad_input_raises_value_error_naming_the_problem():
+    pol = LinearGaussian(4, 1, batch_shape=(3,))
+    with pytest.raises(ValueError, match="observation: expected shape"):
+        pol.log_prob(torch.zeros(3, 5), torch.zeros(3, 1))
+    with pytest.raises(ValueError, match="observation: contains NaN"):
+        pol.sample(torch.full((3, 4), float("nan")))
+    with pytest.raises(ValueError, match="action: expected shape"):
+        pol.log_prob(torch.zeros(3, 4), torch.zeros(3))
+    with pytest.raises(ValueError, match="streams: batch shape"):
+        pol.sample(torch.zeros(3, 4), BatchedStreams((2,), seed=0))
+    with pytest.raises(ValueError, match="grid\\[1\\]"):
+        BarycentricInterpolator([torch.tensor([0.0, 1.0]), torch.tensor([1.0, 0.0])])
+    with pytest.raises(ValueError, match="sigma2"):
+        LinearGaussian(4, 1, sigma2=2.0, learn_sigma=True)
