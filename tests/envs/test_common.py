@@ -1,0 +1,170 @@
+"""Properties every benchmark env has: specs, seeding, partial resets, batch-shape independence, bad input."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs, step_mdp
+
+from auv_torchrl.envs import CartPoleEnv, MountainCarEnv
+
+ENVS = [MountainCarEnv, CartPoleEnv]
+
+
+def _action(env, fill):
+    """A valid action batch: thrust index ``fill`` for mountain car, value ``fill - 1`` for cart-pole."""
+    if isinstance(env, MountainCarEnv):
+        return torch.full(env.batch_size, fill, dtype=torch.int64)
+    return torch.full((*env.batch_size, 1), fill - 1.0, dtype=env.dtype)
+
+
+@pytest.mark.parametrize("cls", ENVS)
+@pytest.mark.parametrize("batch_size", [(), (3,), (2, 3)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_check_env_specs(cls, batch_size, dtype):
+    env = cls(batch_size=batch_size, seed=0, dtype=dtype)
+    check_env_specs(env, seed=0)
+    td = env.rollout(5)
+    assert td["next", "reward"].shape == (*batch_size, 5, 1)
+    assert td["next", "observation"].dtype == dtype
+    for key in ("done", "terminated", "truncated"):
+        assert td["next", key].shape == (*batch_size, 5, 1)
+
+
+@pytest.mark.parametrize("cls", ENVS)
+def test_starts_inside_the_start_box_and_uniform(cls):
+    env = cls(batch_size=(4000,), seed=3, dtype=torch.float64)
+    x = env.reset()["observation"]
+    u = (x - env.start_low) / (env.start_high - env.start_low)
+    assert ((u > 0) & (u < 1)).all()
+    # mean and variance of U(0, 1): 1/2 and 1/12, within 5 standard errors
+    assert (u.mean(0) - 0.5).abs().max() < 5 * math.sqrt(1 / 12 / 4000)
+    assert (u.var(0) - 1 / 12).abs().max() < 5 * math.sqrt(1 / 180 / 4000)
+
+
+@pytest.mark.parametrize("cls", ENVS)
+def test_same_seed_same_numbers(cls):
+    def run(seed):
+        env = cls(batch_size=(4,), seed=seed)
+        td = env.reset()
+        out = []
+        for _ in range(250):
+            td = env.step(td.set("action", _action(env, 2)))
+            out.append(td["next", "observation"])
+            td = env.maybe_reset(step_mdp(td))
+        return torch.stack(out)
+
+    a, b, c = run(5), run(5), run(6)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+    env = cls(batch_size=(4,), seed=5)
+    first = env.reset()["observation"]
+    env.set_seed(5)
+    assert torch.equal(env.reset()["observation"], first)
+
+
+@pytest.mark.parametrize("cls", ENVS)
+def test_starts_independent_of_batch_shape(cls):
+    flat = cls(batch_size=(6,), seed=11).reset()["observation"]
+    grid = cls(batch_size=(2, 3), seed=11).reset()["observation"]
+    single = cls(batch_size=(), seed=11).reset()["observation"]
+    assert torch.equal(grid.reshape(6, -1), flat)
+    assert torch.equal(single, flat[0])
+
+
+@pytest.mark.parametrize("cls", ENVS)
+def test_partial_reset_from_the_mask_alone(cls):
+    env = cls(batch_size=(4,), seed=2)
+    td = env.reset()
+    td = step_mdp(env.step(td.set("action", _action(env, 1))))
+    before = td.clone()
+    mask = torch.tensor([True, False, True, False])
+    # what _reset receives on a partial reset: nothing but the mask
+    raw = env._reset(TensorDict({"_reset": mask[:, None]}, batch_size=env.batch_size))
+    assert raw["step_count"].eq(0).all()
+    td.set("_reset", mask[:, None])
+    out = env.reset(td)
+    assert torch.equal(out["observation"][~mask], before["observation"][~mask])
+    assert out["step_count"][~mask].eq(1).all() and out["step_count"][mask].eq(0).all()
+    assert not torch.equal(out["observation"][mask], before["observation"][mask])
+    assert not out["done"].any()
+
+
+@pytest.mark.parametrize("cls", ENVS)
+def test_element_starts_do_not_depend_on_other_resets(cls):
+    """Element 1's k-th start is the same whatever the batch size and whenever others reset."""
+
+    def starts_of_element_1(n, masks):
+        env = cls(batch_size=(n,), seed=9)
+        td = env.reset()
+        seen = [td["observation"][1].clone()]
+        for m in masks:
+            td.set("_reset", torch.tensor(m)[:, None])
+            td = env.reset(td)
+            if m[1]:
+                seen.append(td["observation"][1].clone())
+        return torch.stack(seen)
+
+    a = starts_of_element_1(2, [[True, True], [False, True], [True, True]])
+    b = starts_of_element_1(5, [[True, False, True, False, True], [False, True, False, False, False],
+                                [True, False, True, True, True], [False, True, False, True, False],
+                                [True, True, True, True, True]])
+    assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("cls", ENVS)
+def test_auto_reset_rollout_restarts_done_elements(cls):
+    env = cls(batch_size=(8,), seed=1, max_steps=30)
+    td = env.rollout(95, break_when_any_done=False)
+    done = td["next", "done"][..., 0]
+    assert done.any()
+    nxt, cur = td["next", "observation"][:, :-1], td["observation"][:, 1:]
+    cont = ~done[:, :-1]
+    assert torch.equal(nxt[cont], cur[cont])
+    assert td["step_count"][:, 1:][~cont].eq(0).all()
+    assert td["next", "step_count"].max() == 30
+    assert torch.equal(td["next", "truncated"][..., 0], td["next", "step_count"][..., 0] == 30)
+
+
+def test_no_truncation_when_max_steps_is_none():
+    env = MountainCarEnv(batch_size=(2,), seed=0, max_steps=None)
+    td = env.reset()
+    td["observation"] = torch.tensor([[-0.5, 0.0], [-0.5, 0.0]])  # no thrust from the valley: never done
+    for _ in range(250):
+        td = step_mdp(env.step(td.set("action", _action(env, 1))))
+    assert td["step_count"].eq(250).all() and not td["done"].any()
+
+
+def test_bad_action_messages():
+    mc = MountainCarEnv(batch_size=(2,), seed=0)
+    with pytest.raises(ValueError, match=r"action: category out of range \[0, 3\), got -1"):
+        mc.step(mc.reset().set("action", torch.tensor([0, -1])))
+    with pytest.raises(ValueError, match=r"action: expected shape \[2\], got \[2, 1\]"):
+        mc.step(mc.reset().set("action", torch.zeros(2, 1, dtype=torch.int64)))
+    with pytest.raises(TypeError, match="action: expected an integer"):
+        mc.step(mc.reset().set("action", torch.tensor([0.0, 1.0])))
+    cp = CartPoleEnv(batch_size=(2,), seed=0)
+    with pytest.raises(ValueError, match="action: contains inf"):
+        cp.step(cp.reset().set("action", torch.tensor([[0.0], [float("inf")]])))
+    with pytest.raises(ValueError, match="action: contains NaN"):
+        cp.step(cp.reset().set("action", torch.tensor([[float("nan")], [0.0]])))
+    with pytest.raises(ValueError, match=r"action: expected shape \[2, 1\], got \[2\]"):
+        cp.step(cp.reset().set("action", torch.zeros(2)))
+    td = cp.reset().set("action", torch.zeros(2, 1))
+    td["observation"][0, 2] = float("nan")
+    with pytest.raises(ValueError, match="observation: contains NaN"):
+        cp.step(td)
+
+
+def test_bad_constructor_arguments():
+    with pytest.raises(ValueError, match="max_steps"):
+        MountainCarEnv(max_steps=0)
+    with pytest.raises(ValueError, match="Q: expected shape"):
+        CartPoleEnv(Q=torch.ones(3))
+    with pytest.raises(ValueError, match="start_half_width"):
+        CartPoleEnv(start_half_width=(0.1, 0.1))
+    with pytest.raises(ValueError, match="tau_s"):
+        CartPoleEnv(tau_s=-1.0)
+    with pytest.raises(ValueError, match="R"):
+        CartPoleEnv(R=float("nan"))

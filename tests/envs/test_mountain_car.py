@@ -1,0 +1,86 @@
+"""Mountain car against eqs. 6.1-6.2 written in numpy and against gymnasium's MountainCar-v0."""
+
+import math
+
+import gymnasium
+import numpy as np
+import torch
+from torchrl.envs.utils import step_mdp
+
+from auv_torchrl.envs import MountainCarEnv
+
+
+def numpy_step(p, v, a):
+    """Eqs. 6.1-6.2 (SPEC 2.1) for one state; a in {-1, 0, +1}. Returns p', v', goal, reward."""
+    v = min(max(v + 0.001 * a - 0.0025 * math.cos(3 * p), -0.07), 0.07)
+    p = p + v
+    if p <= -1.2:
+        p, v = -1.2, 0.0
+    p = min(p, 0.5)
+    goal = p >= 0.5
+    return p, v, goal, (1.0 if goal else -1.0)
+
+
+def _states(n, seed):
+    rng = np.random.default_rng(seed)
+    s = np.stack([rng.uniform(-1.2, 0.5, n), rng.uniform(-0.07, 0.07, n)], -1)
+    # include the corners: walls, the goal edge, the velocity bounds
+    s[:4] = [[-1.2, -0.07], [-1.2, 0.07], [0.49, 0.07], [-1.19, -0.07]]
+    return s
+
+
+def test_transition_matches_the_equations():
+    env = MountainCarEnv(dtype=torch.float64)
+    s = _states(600, 0)
+    a = np.random.default_rng(1).integers(0, 3, len(s))
+    nxt, reward, term = env.transition(torch.as_tensor(s), torch.as_tensor(a))
+    for i in range(len(s)):
+        p, v, goal, r = numpy_step(s[i, 0], s[i, 1], a[i] - 1)
+        np.testing.assert_allclose(nxt[i].numpy(), [p, v], rtol=0, atol=1e-15)
+        assert bool(term[i, 0]) == goal and reward[i, 0].item() == r
+    assert term.any() and (nxt[:, 0] == -1.2).any()  # both the goal and the wall were exercised
+
+
+def test_matches_gymnasium_dynamics_step_by_step():
+    """gymnasium's MountainCar-v0 uses the same force 0.001 and gravity 0.0025; it clips p at 0.6 (not 0.5),
+    so positions are compared on non-goal steps only; its reward is -1 even at the goal."""
+    genv = gymnasium.make("MountainCar-v0").unwrapped
+    genv.reset(seed=0)
+    env = MountainCarEnv(dtype=torch.float64)
+    s = _states(400, 2)
+    for i, (p, v) in enumerate(s):
+        for a in range(3):
+            genv.state = np.array([p, v])
+            _, _, g_term, _, _ = genv.step(a)
+            nxt, _, term = env.transition(torch.tensor([p, v]), torch.tensor(a))
+            assert bool(term) == g_term
+            if not g_term:
+                np.testing.assert_allclose(nxt.numpy(), genv.state, rtol=0, atol=1e-15)
+    # and whole episodes from gymnasium's own start law, under a bang-bang policy
+    for seed in range(3):
+        obs, _ = genv.reset(seed=seed)
+        state = torch.tensor(genv.state, dtype=torch.float64)
+        for t in range(200):
+            a = 2 if state[1] >= 0 else 0
+            _, _, g_term, _, _ = genv.step(a)
+            state, _, term = env.transition(state, torch.tensor(a))
+            assert bool(term) == g_term
+            if g_term:
+                break
+            np.testing.assert_allclose(state.numpy(), genv.state, rtol=0, atol=1e-12)
+        assert g_term
+
+
+def test_episode_rewards_and_truncation():
+    env = MountainCarEnv(batch_size=(2,), dtype=torch.float64, seed=0)
+    td = env.reset()
+    # element 0 sits near the goal and thrusts forward; element 1 idles at the valley's bottom
+    td["observation"] = torch.tensor([[0.45, 0.06], [-math.pi / 6, 0.0]], dtype=torch.float64)
+    steps = []
+    for _ in range(200):
+        steps.append(env.step(td.set("action", torch.tensor([2, 1]))))
+        td = step_mdp(steps[-1])
+    first, last = steps[0]["next"], steps[-1]["next"]
+    assert first["reward"][0] == 1.0 and first["terminated"][0] and not first["truncated"][0]
+    assert all(s["next", "reward"][1] == -1 and not s["next", "done"][1] for s in steps[:-1])
+    assert last["truncated"][1] and not last["terminated"][1] and last["step_count"][1] == 200
