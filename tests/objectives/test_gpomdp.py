@@ -1,0 +1,129 @@
+"""GPOMDPLoss (Algorithm 4) against exact LQR policy gradients and its own online form."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from auv_torchrl.modules import ANN, LinearGaussian, PolicyActor, SoftmaxHead
+from auv_torchrl.objectives import GPOMDPLoss
+from tests.objectives import lqr
+
+
+@pytest.mark.parametrize("lmbda", [1.0, 0.8])
+def test_batch_gradient_matches_the_exact_lqr_gradient(lmbda):
+    """E[sum_k g_k G_k] = sum_k lmbda^-k dJ_lmbda/dK_k (the likelihood-ratio identity for the policy at step
+    k); at lmbda = 1 it is the exact gradient of the expected return. Truth: exact covariance recursion
+    differentiated by autograd. The estimate: per-run gradients of one backward over 50000 runs."""
+    n, T, sigma2 = 50000, 8, 0.25
+    actor = lqr.actor(n, sigma2)
+    loss = GPOMDPLoss(actor, lmbda=lmbda)
+    td = lqr.rollout(actor, n, T)
+    loss(td)["loss_objective"].backward()
+    est = -actor.policy.mean.K.grad.reshape(n, 2)
+    gains = [lqr.K0.clone().requires_grad_() for _ in range(T)]
+    J = lqr.expected_return(gains, lmbda, sigma2, torch.eye(2, dtype=torch.float64))
+    per_step = torch.autograd.grad(J, gains)
+    truth = sum(lmbda ** -k * g for k, g in enumerate(per_step)).reshape(2)
+    z = (est.mean(0) - truth) / (est.std(0) / math.sqrt(n))
+    assert z.abs().max() < 4.5, (est.mean(0), truth, z)
+    if lmbda == 1.0:   # the same as the plain gradient of J with one shared gain
+        K = lqr.K0.clone().requires_grad_()
+        (g,) = torch.autograd.grad(lqr.expected_return([K] * T, 1.0, sigma2, torch.eye(2, dtype=torch.float64)), K)
+        torch.testing.assert_close(g.reshape(2), truth)
+
+
+def random_transitions(actor, n, T, n_obs, seed):
+    g = torch.Generator().manual_seed(seed)
+    td = TensorDict({"observation": torch.randn(n, T, n_obs, generator=g, dtype=torch.float64)}, [n, T])
+    with torch.no_grad():
+        actor(td)
+    done = torch.rand(n, T, 1, generator=g) < 0.2
+    is_init = torch.rand(n, T, 1, generator=g) < 0.1
+    td["is_init"] = is_init
+    td["next"] = TensorDict({"reward": torch.randn(n, T, 1, generator=g, dtype=torch.float64), "done": done}, [n, T])
+    return td
+
+
+def make_actor(kind, n):
+    torch.manual_seed(3)
+    if kind == "softmax_ann":
+        return PolicyActor(SoftmaxHead(ANN(3, 4, 3, batch_shape=(n,), dtype=torch.float64)))
+    return PolicyActor(LinearGaussian(3, 2, learn_sigma=True, batch_shape=(n,), dtype=torch.float64))
+
+
+@pytest.mark.parametrize("kind", ["softmax_ann", "linear_gaussian"])
+@pytest.mark.parametrize("reset", [True, False])
+def test_online_and_batch_forms_give_the_same_total_update(kind, reset):
+    n, T = 3, 20
+    actor = make_actor(kind, n)
+    params = list(actor.parameters())
+    td = random_transitions(actor, n, T, 3, seed=5)
+    loss = GPOMDPLoss(actor, lmbda=0.9, reset_on_episode_start=reset)
+    batch = torch.autograd.grad(loss(td)["loss_objective"], params)
+    online = [torch.zeros_like(p) for p in params]
+    for t in range(T):
+        for acc, g in zip(online, torch.autograd.grad(loss.online_step(td[:, t])["loss_objective"], params)):
+            acc += g
+    for b, o in zip(batch, online):
+        torch.testing.assert_close(b, o)
+
+
+def test_sgd_step_is_the_thesis_update_and_the_trace_is_in_state_dict():
+    n, alpha = 2, 0.05
+    actor = make_actor("linear_gaussian", n)
+    loss = GPOMDPLoss(actor, lmbda=0.5)
+    td = random_transitions(actor, n, 2, 3, seed=1)
+    td["is_init"][:, 0] = True
+    td["next", "done"][:] = False
+    opt = torch.optim.SGD(actor.parameters(), lr=alpha)
+    K = actor.policy.mean.K
+    g0 = torch.autograd.grad(actor.policy.log_prob(td["observation"][:, 0], td["action"][:, 0]).sum(), K)[0]
+    before = K.detach().clone()
+    loss.online_step(td[:, 0])["loss_objective"].backward()
+    opt.step()
+    r = td["next", "reward"][:, 0, 0].reshape(n, 1, 1)
+    torch.testing.assert_close(K.detach(), before + alpha * r * g0)          # theta + alpha r_{t+1} z_{t+1}
+    torch.testing.assert_close(loss.state_dict()["trace_1"], g0)           # K is the 2nd parameter (after eta)
+    fresh = GPOMDPLoss(make_actor("linear_gaussian", n), lmbda=0.5)
+    fresh.load_state_dict(loss.state_dict())
+    torch.testing.assert_close(fresh.traces()[1], g0)
+
+
+def test_batch_form_of_an_ensemble_equals_each_run_alone():
+    n, T = 3, 10
+    actor = make_actor("softmax_ann", n)
+    td = random_transitions(actor, n, T, 3, seed=2)
+    loss = GPOMDPLoss(actor, lmbda=0.9)
+    loss(td)["loss_objective"].backward()
+    for r in range(n):
+        alone = PolicyActor(SoftmaxHead(ANN(3, 4, 3, dtype=torch.float64)))
+        alone.load_state_dict({k: v[r] for k, v in actor.state_dict().items()})
+        GPOMDPLoss(alone, lmbda=0.9)(td[r])["loss_objective"].backward()
+        for pb, pa in zip(actor.parameters(), alone.parameters()):
+            torch.testing.assert_close(pb.grad[r], pa.grad)
+
+
+def test_input_unchanged_gradient_reaches_only_the_actor_and_bad_input_raises():
+    actor = make_actor("linear_gaussian", 2)
+    td = random_transitions(actor, 2, 6, 3, seed=4)
+    before = td.clone()
+    loss = GPOMDPLoss(actor, lmbda=0.9)
+    out = loss(td)
+    assert (td == before).all()
+    out["loss_objective"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+    assert all(not b.requires_grad for b in loss.buffers())
+    assert GPOMDPLoss(actor, 0.9, reduction="none")(td)["loss_objective"].shape == (2, 6)
+    loss.set_keys(reward="cost")
+    with pytest.raises(ValueError, match="cost"):
+        loss(td)
+    bad = td.clone()
+    bad["next", "reward"][0, 0] = float("nan")
+    with pytest.raises(ValueError, match="reward: contains NaN"):
+        GPOMDPLoss(actor, 0.9)(bad)
+    with pytest.raises(ValueError, match="lmbda"):
+        GPOMDPLoss(actor, 1.5)
+    with pytest.raises(ValueError, match="online_step expects"):
+        GPOMDPLoss(actor, 0.9).online_step(td)
