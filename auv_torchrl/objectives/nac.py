@@ -1,0 +1,206 @@
+"""Natural Actor-Critic with LSTD-Q(lambda) (Peters and Schaal; thesis 2.8.4, Algorithm 10, eqs. 2.49-2.53, 3.5)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule
+
+from auv_torchrl.objectives.traces import (actor_parameters, check_rate, linear_surrogate, log_prob, n_per_run,
+                                           next_key, per_run_scores, read, unflatten)
+
+
+class LSTDQ(nn.Module):
+    """LSTD-Q(lambda) sufficient statistics of Algorithm 10 for a batch of runs, on plain tensors.
+
+    Per transition (all ``[*batch_shape, ...]``): phi_hat = [phi(s), d log pi / d theta] (2.50),
+    phi_tilde = [phi(s'), 0] (2.49; zero past a terminal state); z <- lmbda z + phi_hat (z = 0 at an
+    episode start); A <- A + z (phi_hat - gamma phi_tilde)^T; b <- b + z r (2.51); [v, w] solves
+    A [v, w] = b; the actor may step when angle(w, w_prev) <= epsilon (2.52), and then z, A, b are
+    forgotten by beta (2.53). w_prev is the previous transition's w ("two consecutive natural
+    gradients", 3.5).
+
+    The solve is Tikhonov-regularised least squares, min |A tau - b|^2 + rho |tau|^2 with
+    rho = ridge * |A|_F^2 / D (+ a float64 tiny), computed from the stacked system [A; sqrt(rho) I] in
+    float64: finite for any finite A, singular ones included (tau = 0 when A = 0), and A^-1 b to
+    within ~ridge when A is well conditioned. z, A, b, w_prev are buffers (state_dict).
+    """
+
+    def __init__(self, n_critic: int, n_actor: int, batch_shape=(), lmbda: float = 0.8, gamma: float = 0.95,
+                 beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10,
+                 dtype: torch.dtype = torch.float32):
+        super().__init__()
+        self.n_critic, self.n_actor = int(n_critic), int(n_actor)
+        self.batch_shape = torch.Size(batch_shape)
+        self.lmbda, self.gamma, self.beta = check_rate("lmbda", lmbda), check_rate("gamma", gamma), check_rate("beta", beta)
+        self.epsilon = float(epsilon)
+        if not 0.0 <= self.epsilon <= math.pi:
+            raise ValueError(f"epsilon: must be an angle in [0, pi], got {epsilon}")
+        self.ridge = float(ridge)
+        if not self.ridge > 0:
+            raise ValueError(f"ridge: must be positive, got {ridge}")
+        D, B = self.n_critic + self.n_actor, self.batch_shape
+        self.register_buffer("z", torch.zeros(*B, D, dtype=dtype))
+        self.register_buffer("A", torch.zeros(*B, D, D, dtype=dtype))
+        self.register_buffer("b", torch.zeros(*B, D, dtype=dtype))
+        self.register_buffer("w_prev", torch.zeros(*B, self.n_actor, dtype=dtype))
+
+    def reset(self) -> None:
+        for t in (self.z, self.A, self.b, self.w_prev):
+            t.zero_()
+
+    def accumulate(self, phi, phi_next, score, reward, terminal, start) -> None:
+        """Eqs. 2.49-2.51 for one transition per run: phi, phi_next ``[*B, n_critic]``, score ``[*B, n_actor]``,
+        reward ``[*B]``, terminal and start ``[*B]`` bool."""
+        B = self.batch_shape
+        for name, x, shape in (("phi", phi, (*B, self.n_critic)), ("phi_next", phi_next, (*B, self.n_critic)),
+                               ("score", score, (*B, self.n_actor)), ("reward", reward, B)):
+            if x.shape != shape:
+                raise ValueError(f"{name}: expected shape {list(shape)}, got {list(x.shape)}")
+            if not torch.isfinite(x).all():
+                raise ValueError(f"{name}: contains NaN or inf")
+        dt = self.z.dtype
+        phi_hat = torch.cat([phi, score], -1).to(dt)
+        phi_tilde = torch.cat([phi_next.masked_fill(terminal.unsqueeze(-1), 0.0), torch.zeros_like(score)], -1).to(dt)
+        self.z.mul_(self.lmbda).masked_fill_(start.unsqueeze(-1), 0.0).add_(phi_hat)
+        self.A.add_(self.z.unsqueeze(-1) * (phi_hat - self.gamma * phi_tilde).unsqueeze(-2))
+        self.b.add_(self.z * reward.to(dt).unsqueeze(-1))
+
+    def solve(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(v ``[*B, n_critic]``, w ``[*B, n_actor]``) from the regularised solve of A [v, w] = b."""
+        A, b = self.A.double(), self.b.double()
+        D = A.shape[-1]
+        rho = self.ridge * A.square().sum((-2, -1)) / D + torch.finfo(torch.float64).tiny
+        eye = torch.eye(D, dtype=A.dtype).expand_as(A) * rho.sqrt()[..., None, None]
+        tau = torch.linalg.lstsq(torch.cat([A, eye], -2), torch.cat([b, torch.zeros_like(b)], -1).unsqueeze(-1)).solution
+        tau = tau.squeeze(-1).to(self.z.dtype)
+        return tau[..., :self.n_critic], tau[..., self.n_critic:]
+
+    def gate(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(angle(w, w_prev), stepped = angle <= epsilon); forgets z, A, b by beta where stepped (2.53)
+        and stores w as w_prev. An all-zero w or w_prev has angle pi and never steps."""
+        nw, np_ = w.norm(dim=-1), self.w_prev.norm(dim=-1)
+        cos = (w * self.w_prev).sum(-1) / (nw * np_).clamp_min(torch.finfo(w.dtype).tiny)
+        valid = (nw > 0) & (np_ > 0)
+        angle = torch.where(valid, cos.clamp(-1, 1).acos(), torch.full_like(cos, math.pi))
+        stepped = valid & (angle <= self.epsilon)
+        forget = torch.where(stepped, self.beta, 1.0).to(self.z.dtype)
+        self.z.mul_(forget.unsqueeze(-1))
+        self.A.mul_(forget[..., None, None])
+        self.b.mul_(forget.unsqueeze(-1))
+        self.w_prev.copy_(w)
+        return angle, stepped
+
+    def step(self, phi, phi_next, score, reward, terminal, start) -> dict[str, torch.Tensor]:
+        """Algorithm 10's critic for one transition per run: accumulate, solve, gate. Returns v, w, angle, stepped."""
+        self.accumulate(phi, phi_next, score, reward, terminal, start)
+        v, w = self.solve()
+        angle, stepped = self.gate(w)
+        return {"v": v, "w": w, "angle": angle, "stepped": stepped}
+
+
+class NACLoss(LossModule):
+    """NAC with LSTD-Q(lambda) (Algorithm 10) as a TorchRL loss.
+
+    ``forward(td)`` takes one transition per run (``td[*R]``, R = the actor's ``batch_shape``) or a
+    time-ordered ``td[*R, T]`` processed step by step; it updates the ``LSTDQ`` statistics (module
+    state) and returns ``loss_actor = -sum_t stepped_t <w_t, theta>``, so ``SGD(lr=alpha)`` applies
+    theta <- theta + alpha w when the angle test passes (2.52). Over a ``[*R, T]`` batch theta is fixed
+    and the steps add up. Diagnostics: ``w`` and ``v`` after the last transition, ``angle`` and
+    ``stepped`` per transition. Traces restart after ``("next", "done")`` or at ``"is_init"``;
+    ``("next", "terminated")`` (else ``done``) stops bootstrapping. The statistics live in the
+    state_dict (``lstdq.z``, ``lstdq.A``, ...): checkpoint, resume, or move the learner with its
+    critic to another env (6.4.4).
+
+    Args:
+        actor: a ``PolicyActor`` or any actor with ``get_dist(td)``.
+        critic_features: phi(s), a module with ``out_features`` (e.g. ``QuadraticFeatures(4)``, 6.3.3).
+        lmbda, gamma, beta, epsilon: 0.8, 0.95, 0.9, pi/180 in 6.3.3 and 6.4.2.
+        ridge: relative Tikhonov weight of the solve (``LSTDQ``).
+
+    Example:
+        >>> loss = NACLoss(PolicyActor(LinearGaussian(4, 1, batch_shape=(100,))), QuadraticFeatures(4))
+        >>> opt = torch.optim.SGD(loss.actor_network.parameters(), lr=0.01)
+        >>> out = loss(transition_td)            # [100] transitions, one per run
+        >>> out["loss_actor"].backward(); opt.step(); opt.zero_grad()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read: ``observation``, ``action``, ``is_init`` at the root; ``observation``, ``reward``,
+        ``done``, ``terminated`` under ``"next"``."""
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        is_init: NestedKey = "is_init"
+
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_actor", "w", "v", "angle", "stepped"]
+
+    def __init__(self, actor: nn.Module, critic_features: nn.Module, lmbda: float = 0.8, gamma: float = 0.95,
+                 beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10):
+        self._functional = False
+        super().__init__()
+        self.reduction = "sum"
+        self.actor_network = actor
+        self.critic_features = critic_features
+        n_critic = getattr(critic_features, "out_features", None)
+        if not isinstance(n_critic, int):
+            raise ValueError("critic_features: needs an integer out_features attribute")
+        params, self.batch_shape = actor_parameters(actor)
+        self.lstdq = LSTDQ(n_critic, n_per_run(params, self.batch_shape), self.batch_shape, lmbda, gamma, beta,
+                           epsilon, ridge, dtype=params[0].dtype)
+        self.register_buffer("episode_ended", torch.zeros(self.batch_shape, dtype=torch.bool))
+
+    @property
+    def functional(self) -> bool:
+        return False
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def reset(self) -> None:
+        """Forget the critic's statistics and the episode state (a fresh learner with the same actor)."""
+        self.lstdq.reset()
+        self.episode_ended.zero_()
+
+    def _transition(self, td: TensorDictBase, params: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+        keys, R = self.tensor_keys, self.batch_shape
+        score = per_run_scores(log_prob(self.actor_network, td, keys.action), params, R)
+        phi = self.critic_features(read(td, keys.observation))
+        phi_next = self.critic_features(read(td, next_key(keys.observation)))
+        done = read(td, next_key(keys.done), R).bool()
+        terminal = (read(td, next_key(keys.terminated), R).bool()
+                    if next_key(keys.terminated) in td.keys(include_nested=True) else done)
+        start = self.episode_ended.clone()
+        if keys.is_init in td.keys(include_nested=True):
+            start |= read(td, keys.is_init, R).bool()
+        out = self.lstdq.step(phi, phi_next, score.detach(), read(td, next_key(keys.reward), R), terminal, start)
+        self.episode_ended.copy_(done)
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        R, nR = self.batch_shape, len(self.batch_shape)
+        if tensordict.batch_size[:nR] != R or tensordict.batch_dims - nR not in (0, 1):
+            raise ValueError(f"tensordict: expected batch {list(R)} (one transition per run) or {[*R, 'T']}, "
+                             f"got {list(tensordict.batch_size)}")
+        params, _ = actor_parameters(self.actor_network)
+        timed = tensordict.batch_dims == nR + 1
+        steps = tensordict.unbind(nR) if timed else (tensordict,)
+        outs = [self._transition(td, params) for td in steps]
+        stepped = torch.stack([o["stepped"] for o in outs], -1)
+        update = sum(o["w"] * o["stepped"].unsqueeze(-1).to(o["w"]) for o in outs)
+        loss_actor = -linear_surrogate(unflatten(update, params, R), params)
+        angle = torch.stack([o["angle"] for o in outs], -1)
+        if not timed:
+            stepped, angle = stepped.squeeze(-1), angle.squeeze(-1)
+        return TensorDict({"loss_actor": loss_actor, "w": outs[-1]["w"], "v": outs[-1]["v"], "angle": angle,
+                           "stepped": stepped}, batch_size=[])

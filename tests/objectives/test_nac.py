@@ -1,0 +1,204 @@
+"""NACLoss / LSTDQ (Algorithm 10) against the exact natural gradient and value function of a scalar
+LQR, direct solves, and the eqs. 2.49-2.53 written out by hand."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
+from auv_torchrl.objectives import LSTDQ, NACLoss
+
+a_, b_, q_, r_, gamma = 1.0, 0.5, 1.0, 0.5, 0.9     # x' = a x + b u, r = -(q x^2 + r u^2)
+K_, eta_ = -0.6, 0.0                                  # sigma = 0.1 + 1/(1 + e^0) = 0.6
+
+
+def closed_form(K, eta, m0=1.0):
+    """V(x) = p x^2 + c for u ~ N(K x, sigma^2) (discounted Lyapunov equation), J = E_{x0 ~ N(0, m0)} V, and
+    the Fisher matrix F = sum_t gamma^t E[score score^T] over the same discounted state distribution."""
+    sigma = 0.1 + torch.sigmoid(-eta)
+    c = a_ + b_ * K
+    p = -(q_ + r_ * K**2) / (1 - gamma * c**2)
+    const = (-r_ * sigma**2 + gamma * p * b_**2 * sigma**2) / (1 - gamma)
+    J = p * m0 + const
+    S = (m0 + gamma * b_**2 * sigma**2 / (1 - gamma)) / (1 - gamma * c**2)     # sum_t gamma^t E[x_t^2]
+    dsigma = -torch.sigmoid(-eta) * (1 - torch.sigmoid(-eta))
+    F = torch.diag(torch.stack([2 * dsigma**2 / sigma**2 / (1 - gamma), S / sigma**2]))   # (eta, K) order
+    return p, const, J, F
+
+
+def natural_gradient():
+    K = torch.tensor(K_, dtype=torch.float64, requires_grad=True)
+    eta = torch.tensor(eta_, dtype=torch.float64, requires_grad=True)
+    p, const, J, F = closed_form(K, eta)
+    grad = torch.stack(torch.autograd.grad(J, [eta, K]))
+    return torch.linalg.solve(F.detach(), grad), torch.stack([p, const]).detach()
+
+
+def scalar_rollout(actor, n, T):
+    x = torch.randn(n, 1, dtype=torch.float64)
+    steps = []
+    for t in range(T):
+        td = TensorDict({"observation": x}, [n])
+        with torch.no_grad():
+            actor(td)
+        u = td["action"]
+        xn = a_ * x + b_ * u
+        done = torch.full((n, 1), t == T - 1)
+        td["next"] = TensorDict({"observation": xn, "reward": -(q_ * x**2 + r_ * u**2), "done": done,
+                                 "terminated": torch.zeros_like(done)}, [n])
+        steps.append(td)
+        x = xn
+    return torch.stack(steps, 1)
+
+
+def lqr_actor(n):
+    pol = LinearGaussian(1, 1, sigma2=0.36, learn_sigma=True, batch_shape=(n,), dtype=torch.float64)
+    with torch.no_grad():
+        pol.mean.K.fill_(K_)
+    assert torch.allclose(pol.eta, torch.zeros_like(pol.eta), atol=1e-12)
+    return PolicyActor(pol)
+
+
+def test_closed_form_natural_gradient_is_the_compatible_advantage():
+    """Sanity of the truth: for LQR the advantage is exactly score . w with w = F^-1 grad J."""
+    ng, (p, _) = natural_gradient()
+    sigma = 0.6
+    s = 0.5
+    w_K = 2 * sigma**2 * (gamma * p * b_ * (a_ + b_ * K_) - r_ * K_)
+    w_eta = (gamma * p * b_**2 - r_) * sigma**3 / (-s * (1 - s))
+    torch.testing.assert_close(ng, torch.stack([w_eta, w_K]))
+
+
+@pytest.mark.parametrize("lmbda", [0.0, 0.8])
+def test_lstdq_w_is_the_natural_gradient_and_v_the_value_function(lmbda):
+    """For LQR the critic [phi(s) v + score . w] represents Q exactly and, the dynamics being
+    deterministic, every TD error vanishes at the true [v, w]: each run's LSTD-Q(lambda) solution is
+    F^-1 grad J and the true V to solver precision, for any lambda."""
+    n, episodes, T = 8, 2, 50
+    actor = lqr_actor(n)
+    loss = NACLoss(actor, QuadraticFeatures(1), lmbda=lmbda, gamma=gamma, beta=1.0)
+    out = loss(torch.cat([scalar_rollout(actor, n, T) for _ in range(episodes)], 1))
+    ng, v_true = natural_gradient()
+    torch.testing.assert_close(out["w"], ng.expand(n, 2), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["v"], v_true.expand(n, 2), rtol=1e-5, atol=1e-6)
+
+
+def test_regularised_solve_is_the_direct_solve_and_never_nan():
+    g = torch.Generator().manual_seed(0)
+    core = LSTDQ(3, 2, batch_shape=(4,), dtype=torch.float64)
+    core.A.copy_(torch.randn(4, 5, 5, generator=g, dtype=torch.float64) + 5 * torch.eye(5, dtype=torch.float64))
+    core.b.copy_(torch.randn(4, 5, generator=g, dtype=torch.float64))
+    v, w = core.solve()
+    torch.testing.assert_close(torch.cat([v, w], -1), torch.linalg.solve(core.A, core.b))
+    core.reset()                                                      # A = 0: tau = 0
+    v, w = core.solve()
+    assert (v == 0).all() and (w == 0).all()
+    # first steps of a fresh learner: rank-one and rank-deficient A, zero scores
+    actor = PolicyActor(LinearGaussian(4, 1, batch_shape=(3,)))
+    loss = NACLoss(actor, QuadraticFeatures(4))
+    for k in range(5):
+        obs = torch.zeros(3, 4) if k < 2 else torch.randn(3, 4)
+        td = TensorDict({"observation": obs, "next": {"observation": obs, "reward": torch.zeros(3, 1),
+                                                      "done": torch.zeros(3, 1, dtype=torch.bool)}}, [3])
+        with torch.no_grad():
+            actor(td)
+        out = loss(td)
+        for key in ("w", "v", "angle", "loss_actor"):
+            assert torch.isfinite(out[key]).all(), (k, key)
+
+
+def test_statistics_follow_eqs_2_49_to_2_53_by_hand():
+    lm, gm, bt = 0.7, 0.9, 0.5
+    core = LSTDQ(2, 1, lmbda=lm, gamma=gm, beta=bt, epsilon=math.pi, dtype=torch.float64)
+    z, A, b = torch.zeros(3, dtype=torch.float64), torch.zeros(3, 3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    g = torch.Generator().manual_seed(1)
+    w_prev = torch.zeros(1, dtype=torch.float64)
+    for t, (terminal, start) in enumerate([(False, True), (False, False), (True, False), (False, True)]):
+        phi, phin, sc, r = (torch.randn(k, generator=g, dtype=torch.float64) for k in (2, 2, 1, ()))
+        out = core.step(phi, phin, sc, r, torch.tensor(terminal), torch.tensor(start))
+        hat = torch.cat([phi, sc])
+        tilde = torch.zeros(3, dtype=torch.float64) if terminal else torch.cat([phin, torch.zeros(1, dtype=torch.float64)])
+        z = (0 if start else lm) * z + hat
+        A = A + torch.outer(z, hat - gm * tilde)
+        b = b + z * r
+        tau = torch.linalg.lstsq(A, b).solution if t < 2 else torch.linalg.solve(A, b)
+        if t >= 2:
+            torch.testing.assert_close(torch.cat([out["v"], out["w"]]), tau, rtol=1e-6, atol=1e-8)
+        w = out["w"]
+        stepped = bool(w.norm() > 0 and w_prev.norm() > 0)          # epsilon = pi: any nonzero pair steps
+        assert bool(out["stepped"]) == stepped
+        if stepped:
+            z, A, b = bt * z, bt * A, bt * b
+        w_prev = w
+        torch.testing.assert_close(core.A, A)
+        torch.testing.assert_close(core.z, z)
+        torch.testing.assert_close(core.b, b)
+
+
+def transitions(actor, n, T, seed, n_obs=4):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, T + 1, n_obs, generator=g) * 0.1
+    td = TensorDict({"observation": obs[:, :-1],
+                     "next": {"observation": obs[:, 1:], "reward": -torch.rand(n, T, 1, generator=g),
+                              "done": torch.rand(n, T, 1, generator=g) < 0.1}}, [n, T])
+    td["next", "terminated"] = td["next", "done"] & (torch.rand(n, T, 1, generator=g) < 0.5)
+    with torch.no_grad():
+        actor(td)
+    return td
+
+
+def test_sgd_applies_theta_plus_alpha_w_when_stepped():
+    n, alpha = 5, 0.01
+    actor = PolicyActor(LinearGaussian(4, 1, batch_shape=(n,)))
+    loss = NACLoss(actor, QuadraticFeatures(4), epsilon=math.pi / 2)
+    opt = torch.optim.SGD(actor.parameters(), lr=alpha)
+    td = transitions(actor, n, 30, seed=3)
+    for t in range(30):
+        K = actor.policy.mean.K.detach().clone()
+        out = loss(td[:, t])
+        out["loss_actor"].backward()
+        opt.step()
+        opt.zero_grad()
+        expected = K + alpha * (out["w"] * out["stepped"].unsqueeze(-1)).reshape(n, 1, 4)
+        torch.testing.assert_close(actor.policy.mean.K.detach(), expected)
+    assert out["stepped"].shape == (n,) and 0 < int(loss(td[:, 0])["stepped"].sum()) <= n
+
+
+def test_state_dict_round_trip_resumes_identically():
+    n = 3
+    torch.manual_seed(0)
+    a1 = PolicyActor(LinearGaussian(4, 1, batch_shape=(n,)))
+    l1 = NACLoss(a1, QuadraticFeatures(4))
+    td = transitions(a1, n, 20, seed=4)
+    l1(td[:, :10])
+    a2 = PolicyActor(LinearGaussian(4, 1, batch_shape=(n,)))
+    l2 = NACLoss(a2, QuadraticFeatures(4))
+    l2.load_state_dict(l1.state_dict())
+    o1, o2 = l1(td[:, 10:]), l2(td[:, 10:])
+    for key in ("w", "v", "angle", "stepped", "loss_actor"):
+        torch.testing.assert_close(o1[key], o2[key])
+    assert {"lstdq.z", "lstdq.A", "lstdq.b", "lstdq.w_prev", "episode_ended"} <= set(l1.state_dict())
+
+
+def test_input_unchanged_gradient_reaches_only_the_actor_and_bad_input_raises():
+    actor = PolicyActor(LinearGaussian(4, 1, learn_sigma=True, batch_shape=(2,)))
+    loss = NACLoss(actor, QuadraticFeatures(4), epsilon=math.pi)
+    td = transitions(actor, 2, 8, seed=5)
+    before = td.clone()
+    out = loss(td)
+    assert (td == before).all()
+    out["loss_actor"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+    assert all(not b.requires_grad for b in loss.buffers())
+    with pytest.raises(ValueError, match="tensordict: expected batch"):
+        loss(td.reshape(-1))
+    bad = td.clone()
+    bad["next", "reward"][0, 0] = float("nan")
+    with pytest.raises(ValueError, match="reward: contains NaN"):
+        loss(bad)
+    with pytest.raises(ValueError, match="critic_features"):
+        NACLoss(actor, torch.nn.Identity())
+    with pytest.raises(ValueError, match="beta"):
+        NACLoss(actor, QuadraticFeatures(4), beta=2.0)
