@@ -8,13 +8,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import LossModule
 
+from auv_torchrl.objectives._base import EpisodicLoss
 from auv_torchrl.objectives.traces import (actor_parameters, check_rate, lambda_return, linear_surrogate, log_prob,
                                            next_key, read)
 
 
-class GPOMDPLoss(LossModule):
+class GPOMDPLoss(EpisodicLoss):
     """GPOMDP: z_{t+1} = lmbda z_t + d log pi(a_t|s_t) / d theta; theta <- theta + alpha r_{t+1} z_{t+1}.
 
     Batch form, ``forward(td[*B, T])`` (time last): ``loss_objective = -sum_t G_t log pi(a_t|s_t)`` with
@@ -62,17 +62,10 @@ class GPOMDPLoss(LossModule):
         self.actor_network = actor
         self.lmbda = check_rate("lmbda", lmbda)
         self.reset_on_episode_start = bool(reset_on_episode_start)
-        params, self.batch_shape = actor_parameters(actor)
+        params, batch_shape = actor_parameters(actor)
+        self._init_episodes(batch_shape)
         for i, p in enumerate(params):
             self.register_buffer(f"trace_{i}", torch.zeros_like(p.detach()))
-        self.register_buffer("episode_ended", torch.zeros(self.batch_shape, dtype=torch.bool))
-
-    @property
-    def functional(self) -> bool:
-        return False
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
 
     def traces(self) -> list[torch.Tensor]:
         """The online eligibility traces z, one per actor parameter, shaped like it."""
@@ -115,9 +108,7 @@ class GPOMDPLoss(LossModule):
         params, _ = actor_parameters(self.actor_network)
         lp = log_prob(self.actor_network, tensordict, self.tensor_keys.action)
         grads = torch.autograd.grad(lp.sum(), params, allow_unused=True)
-        start = self.episode_ended.clone()
-        if self.tensor_keys.is_init in tensordict.keys(include_nested=True):
-            start |= read(tensordict, self.tensor_keys.is_init, self.batch_shape).bool()
+        start = self._episode_start(tensordict)
         if not self.reset_on_episode_start:
             start.zero_()
         reward = read(tensordict, next_key(self.tensor_keys.reward), self.batch_shape)
@@ -128,5 +119,5 @@ class GPOMDPLoss(LossModule):
             if g is not None:
                 z.add_(g)
             updates.append(reward.reshape(shape).to(z) * z)
-        self.episode_ended.copy_(read(tensordict, next_key(self.tensor_keys.done), self.batch_shape).bool())
+        self._record_episode_end(tensordict)
         return TensorDict({"loss_objective": -linear_surrogate(updates, params)}, batch_size=[])

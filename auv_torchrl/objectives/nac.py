@@ -9,8 +9,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.objectives import LossModule
 
+from auv_torchrl.objectives._base import EpisodicLoss
 from auv_torchrl.objectives.traces import (actor_parameters, check_rate, linear_surrogate, log_prob, n_per_run,
                                            next_key, per_run_scores, read, unflatten)
 
@@ -104,7 +104,7 @@ class LSTDQ(nn.Module):
         return {"v": v, "w": w, "angle": angle, "stepped": stepped}
 
 
-class NACLoss(LossModule):
+class NACLoss(EpisodicLoss):
     """NAC with LSTD-Q(lambda) (Algorithm 10) as a TorchRL loss.
 
     ``forward(td)`` takes one transition per run (``td[*R]``, R = the actor's ``batch_shape``) or a
@@ -155,17 +155,10 @@ class NACLoss(LossModule):
         n_critic = getattr(critic_features, "out_features", None)
         if not isinstance(n_critic, int):
             raise ValueError("critic_features: needs an integer out_features attribute")
-        params, self.batch_shape = actor_parameters(actor)
-        self.lstdq = LSTDQ(n_critic, n_per_run(params, self.batch_shape), self.batch_shape, lmbda, gamma, beta,
+        params, batch_shape = actor_parameters(actor)
+        self._init_episodes(batch_shape)
+        self.lstdq = LSTDQ(n_critic, n_per_run(params, batch_shape), batch_shape, lmbda, gamma, beta,
                            epsilon, ridge, dtype=params[0].dtype)
-        self.register_buffer("episode_ended", torch.zeros(self.batch_shape, dtype=torch.bool))
-
-    @property
-    def functional(self) -> bool:
-        return False
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
 
     def reset(self) -> None:
         """Forget the critic's statistics and the episode state (a fresh learner with the same actor)."""
@@ -177,15 +170,11 @@ class NACLoss(LossModule):
         score = per_run_scores(log_prob(self.actor_network, td, keys.action), params, R)
         phi = self.critic_features(read(td, keys.observation))
         phi_next = self.critic_features(read(td, next_key(keys.observation)))
-        done = read(td, next_key(keys.done), R).bool()
+        start = self._episode_start(td)
+        done = self._record_episode_end(td)
         terminal = (read(td, next_key(keys.terminated), R).bool()
                     if next_key(keys.terminated) in td.keys(include_nested=True) else done)
-        start = self.episode_ended.clone()
-        if keys.is_init in td.keys(include_nested=True):
-            start |= read(td, keys.is_init, R).bool()
-        out = self.lstdq.step(phi, phi_next, score.detach(), read(td, next_key(keys.reward), R), terminal, start)
-        self.episode_ended.copy_(done)
-        return out
+        return self.lstdq.step(phi, phi_next, score.detach(), read(td, next_key(keys.reward), R), terminal, start)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         R, nR = self.batch_shape, len(self.batch_shape)
