@@ -72,7 +72,10 @@ class EpisodicEnv(EnvBase):
         return self.start_low + (self.start_high - self.start_low) * u.to(self.start_low)
 
     def transition(self, state: torch.Tensor, action: torch.Tensor):
-        """``(state, action) -> (next_state, reward [..., 1], terminated [..., 1])``, pure tensors."""
+        """``(state, action) -> (next_state, reward [..., 1], terminated [..., 1])``, pure tensors.
+
+        The fast path: no validation (``_step`` runs ``check_action`` first), any leading dims.
+        """
         raise NotImplementedError
 
     def check_action(self, action: torch.Tensor) -> None:

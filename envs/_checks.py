@@ -26,9 +26,10 @@ def check_categories(key: str, x: torch.Tensor, n: int) -> None:
     """``TypeError`` unless ``x`` is an integer tensor, ``ValueError`` unless every entry is in ``[0, n)``."""
     if x.dtype.is_floating_point or x.dtype.is_complex or x.dtype == torch.bool:
         raise TypeError(f"{key}: expected an integer category index tensor, got dtype {x.dtype}")
-    bad = (x < 0) | (x >= n)
-    if bad.any():
-        raise ValueError(f"{key}: category out of range [0, {n}), got {int(x[bad][0])}")
+    if x.numel():
+        lo, hi = (int(t) for t in torch.aminmax(x))
+        if lo < 0 or hi >= n:
+            raise ValueError(f"{key}: category out of range [0, {n}), got {lo if lo < 0 else hi}")
 
 
 def as_vector(name: str, value, n: int, dtype=torch.float64) -> torch.Tensor:

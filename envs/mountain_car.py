@@ -47,6 +47,8 @@ class MountainCarEnv(EpisodicEnv):
         self._make_common_specs(Bounded(low.expand(*b, 2), high.expand(*b, 2), (*b, 2), dtype=dtype,
                                         device=self.device))
         self.action_spec = Categorical(3, b, dtype=torch.int64, device=self.device)
+        # 0.001 a_t of eq. 6.1 per action index, looked up in one op on the step path
+        self._thrust = FORCE * torch.tensor([-1.0, 0.0, 1.0], dtype=dtype, device=self.device)
 
     def check_action(self, action: torch.Tensor) -> None:
         check_shape("action", action, self.batch_size)
@@ -58,12 +60,11 @@ class MountainCarEnv(EpisodicEnv):
         Returns ``(next_state [..., 2], reward [..., 1], terminated [..., 1])``.
         """
         p, v = state.unbind(-1)
-        thrust = (action - 1).to(state.dtype)
-        v = (v + FORCE * thrust - GRAVITY * torch.cos(3 * p)).clamp(V_MIN, V_MAX)
+        v = (v + self._thrust[action]).sub_(torch.cos(3 * p), alpha=GRAVITY).clamp_(V_MIN, V_MAX)
         p = p + v
         at_wall = p <= P_MIN
-        p = p.clamp(P_MIN, P_MAX)
-        v = v.masked_fill(at_wall, 0.0)
+        p.clamp_(P_MIN, P_MAX)
+        v.masked_fill_(at_wall, 0.0)
         terminated = (p >= P_MAX).unsqueeze(-1)
-        reward = terminated.to(state.dtype) * 2 - 1
+        reward = terminated.to(state.dtype).mul_(2).sub_(1)
         return torch.stack([p, v], -1), reward, terminated
