@@ -90,7 +90,7 @@ def from_pieces(pieces, *, name: str = "custom", thickness_m: float = 0.05, ds_m
                 start_m=(0.0, 0.0), heading_rad: float = 0.0) -> CableLayout:
     """Integrate ``pieces`` = [(length_m, curvature_per_m), ...] into a :class:`CableLayout`.
 
-    Each piece is cut into steps of at most ``ds_m``; a step of length ``l`` on an arc of
+    Each curved piece is cut into steps of at most ``ds_m`` (a straight one is one segment); a step of length ``l`` on an arc of
     curvature ``k`` is its exact chord (length ``2 sin(k l / 2) / k``, direction the mean heading).
     """
     if ds_m <= 0:
@@ -99,7 +99,7 @@ def from_pieces(pieces, *, name: str = "custom", thickness_m: float = 0.05, ds_m
     for j, (length, k) in enumerate(pieces):
         if not (length > 0 and math.isfinite(length) and math.isfinite(k)):
             raise ValueError(f"pieces[{j}]: length must be > 0 and curvature finite, got ({length}, {k})")
-        n = max(1, math.ceil(length / ds_m))
+        n = 1 if k == 0 else max(1, math.ceil(length / ds_m))  # a straight piece is one exact segment
         steps += [length / n] * n
         curv += [k] * n
     if not steps:

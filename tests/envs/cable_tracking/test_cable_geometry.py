@@ -118,7 +118,9 @@ def test_fit_matches_dense_sampling_svd(name):
     h = torch.full((7,), 0.8, dtype=torch.float64)
     v = CAM.view(layout.segments_m, xy, yaw, h)
     verts = layout.vertices_m.numpy()
-    fine = np.concatenate([np.linspace(verts[i], verts[i + 1], 200, endpoint=False) for i in range(len(verts) - 1)])
+    # uniform in arc length: about one point per millimetre of every segment
+    counts = np.ceil(np.linalg.norm(np.diff(verts, axis=0), axis=1) / 1e-3).astype(int)
+    fine = np.concatenate([np.linspace(verts[i], verts[i + 1], c, endpoint=False) for i, c in enumerate(counts)])
     for n in range(7):
         c, sn = math.cos(float(yaw[n])), math.sin(float(yaw[n]))
         rel = fine - xy[n].numpy()
