@@ -26,9 +26,9 @@ class LSTDQ(nn.Module):
     gradients", 3.5).
 
     The solve is Tikhonov-regularised least squares, min |A tau - b|^2 + rho |tau|^2 with
-    rho = ridge * |A|_F^2 / D (+ a float64 tiny), computed from the stacked system [A; sqrt(rho) I] in
-    float64: finite for any finite A, singular ones included (tau = 0 when A = 0), and A^-1 b to
-    within ~ridge when A is well conditioned. z, A, b, w_prev are buffers (state_dict).
+    rho = ridge * |A|_F^2 / D (+ a float64 tiny), by Cholesky of A^T A + rho I in float64 (positive
+    definite, condition number below ~D / ridge): finite for any finite A, singular ones included
+    (tau = 0 when A = 0), and A^-1 b to within ~ridge when A is well conditioned. z, A, b, w_prev are buffers (state_dict).
     """
 
     def __init__(self, n_critic: int, n_actor: int, batch_shape=(), lmbda: float = 0.8, gamma: float = 0.95,
@@ -76,9 +76,9 @@ class LSTDQ(nn.Module):
         A, b = self.A.double(), self.b.double()
         D = A.shape[-1]
         rho = self.ridge * A.square().sum((-2, -1)) / D + torch.finfo(torch.float64).tiny
-        eye = torch.eye(D, dtype=A.dtype).expand_as(A) * rho.sqrt()[..., None, None]
-        tau = torch.linalg.lstsq(torch.cat([A, eye], -2), torch.cat([b, torch.zeros_like(b)], -1).unsqueeze(-1)).solution
-        tau = tau.squeeze(-1).to(self.z.dtype)
+        normal = A.mT @ A + torch.eye(D, dtype=A.dtype) * rho[..., None, None]
+        L, _ = torch.linalg.cholesky_ex(normal)
+        tau = torch.cholesky_solve((A.mT @ b.unsqueeze(-1)), L).squeeze(-1).to(self.z.dtype)
         return tau[..., :self.n_critic], tau[..., self.n_critic:]
 
     def gate(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
