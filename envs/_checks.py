@@ -17,7 +17,9 @@ def check_shape(key: str, x: torch.Tensor, shape) -> None:
 
 def check_finite(key: str, x: torch.Tensor) -> None:
     """``ValueError`` if ``x`` holds a NaN or an infinity."""
-    if not torch.isfinite(x).all():
+    # a NaN or inf makes the sum non-finite: one reduction on the step path; the elementwise test
+    # runs only then (a sum can also overflow from finite entries)
+    if not torch.isfinite(x.sum()) and not torch.isfinite(x).all():
         problem = "NaN" if torch.isnan(x).any() else "inf"
         raise ValueError(f"{key}: contains {problem}")
 

@@ -77,9 +77,9 @@ class CartPoleEnv(EpisodicEnv):
         A, B = cartpole_matrices(tau_s, nu, g)
         self.A, self.B, self.Q = (t.to(self.device, dtype) for t in (A, B, Qt))
         # one matmul gives the next state and the reward's quadratic forms: with z = [x, a] and
-        # G = [[A^T, Q, 0], [B^T, 0, R]], z @ G = [x'^T, x^T Q, a R] and x^T Q x + a R a = (z @ G)[4:] . z
+        # G = [[A^T, -Q, 0], [B^T, 0, -R]], z @ G = [x'^T, -x^T Q, -a R] and r = (z @ G)[4:] . z
         G = torch.zeros(5, 9, dtype=torch.float64)
-        G[:4, :4], G[4, :4], G[:4, 4:8], G[4, 8] = A.T, B, Qt, float(R)
+        G[:4, :4], G[4, :4], G[:4, 4:8], G[4, 8] = A.T, B, -Qt, -float(R)
         self._G = G.to(self.device, dtype)
         self._bounds = torch.tensor([p_max, theta_max], dtype=dtype, device=self.device)
         self.R, self.p_max, self.theta_max, self.action_max = float(R), float(p_max), float(theta_max), float(action_max)
@@ -100,7 +100,7 @@ class CartPoleEnv(EpisodicEnv):
         z = torch.cat([state, a], -1)
         out = z @ self._G
         next_state = out[..., :4]
-        reward = -(out[..., 4:] * z).sum(-1, keepdim=True)
+        reward = (out[..., 4:] * z).sum(-1, keepdim=True)
         # p and theta are coordinates 0 and 2
         terminated = (next_state[..., ::2].abs() > self._bounds).any(-1, keepdim=True)
         return next_state, reward, terminated

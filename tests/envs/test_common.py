@@ -168,3 +168,11 @@ def test_bad_constructor_arguments():
         CartPoleEnv(tau_s=-1.0)
     with pytest.raises(ValueError, match="R"):
         CartPoleEnv(R=float("nan"))
+
+
+def test_finite_check_is_exact_when_the_sum_overflows():
+    from auv_torchrl.envs._checks import check_finite
+
+    check_finite("x", torch.tensor([3e38, 3e38]))  # finite entries whose float32 sum is inf
+    with pytest.raises(ValueError, match="x: contains inf"):
+        check_finite("x", torch.tensor([1.0, -float("inf")]))
