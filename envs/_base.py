@@ -35,8 +35,6 @@ class EpisodicEnv(EnvBase):
         batch_size, device, dtype: the batch (any shape), device and float dtype of the env.
     """
 
-    _batch_locked = True
-
     def __init__(self, *, start_low: torch.Tensor, start_high: torch.Tensor, max_steps: int | None,
                  seed: int | None, batch_size, device, dtype: torch.dtype):
         if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
@@ -46,11 +44,12 @@ class EpisodicEnv(EnvBase):
         super().__init__(batch_size=torch.Size(batch_size), device=torch.device(device))
         self.dtype = dtype
         self.max_steps = None if max_steps is None else int(max_steps)
-        self.start_low = start_low.to(self.device, dtype)
-        self.start_high = start_high.to(self.device, dtype)
+        # constants are buffers so that env.to(device) moves them with the specs
+        self.register_buffer("start_low", start_low.to(self.device, dtype))
+        self.register_buffer("start_high", start_high.to(self.device, dtype))
         self.obs_dim = self.start_low.numel()
-        self._streams = BatchedStreams(self.batch_size, 0, block=_STREAM_BLOCK, device=self.device,
-                                       dtype=torch.float64)
+        # the streams' CPU generators are the same on every device; start_states moves their draws
+        self._streams = BatchedStreams(self.batch_size, 0, block=_STREAM_BLOCK, dtype=torch.float64)
         self._set_seed(seed)
 
     def _make_common_specs(self, observation_spec) -> None:

@@ -75,13 +75,14 @@ class CartPoleEnv(EpisodicEnv):
             raise ValueError(f"Q: expected shape [4] or [4, 4], got {list(Qt.shape)}")
         check_finite("Q", Qt)
         A, B = cartpole_matrices(tau_s, nu, g)
-        self.A, self.B, self.Q = (t.to(self.device, dtype) for t in (A, B, Qt))
+        for name, t in (("A", A), ("B", B), ("Q", Qt)):
+            self.register_buffer(name, t.to(self.device, dtype))
         # one matmul gives the next state and the reward's quadratic forms: with z = [x, a] and
         # G = [[A^T, -Q, 0], [B^T, 0, -R]], z @ G = [x'^T, -x^T Q, -a R] and r = (z @ G)[4:] . z
         G = torch.zeros(5, 9, dtype=torch.float64)
         G[:4, :4], G[4, :4], G[:4, 4:8], G[4, 8] = A.T, B, -Qt, -float(R)
-        self._G = G.to(self.device, dtype)
-        self._bounds = torch.tensor([p_max, theta_max], dtype=dtype, device=self.device)
+        self.register_buffer("_G", G.to(self.device, dtype))
+        self.register_buffer("_bounds", torch.tensor([p_max, theta_max], dtype=dtype, device=self.device))
         self.R, self.p_max, self.theta_max, self.action_max = float(R), float(p_max), float(theta_max), float(action_max)
         b = self.batch_size
         self._make_common_specs(Unbounded((*b, 4), dtype=dtype, device=self.device))

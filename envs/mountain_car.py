@@ -48,7 +48,7 @@ class MountainCarEnv(EpisodicEnv):
                                         device=self.device))
         self.action_spec = Categorical(3, b, dtype=torch.int64, device=self.device)
         # 0.001 a_t of eq. 6.1 per action index, looked up in one op on the step path
-        self._thrust = FORCE * torch.tensor([-1.0, 0.0, 1.0], dtype=dtype, device=self.device)
+        self.register_buffer("_thrust", FORCE * torch.tensor([-1.0, 0.0, 1.0], dtype=dtype, device=self.device))
 
     def check_action(self, action: torch.Tensor) -> None:
         check_shape("action", action, self.batch_size)

@@ -176,3 +176,11 @@ def test_finite_check_is_exact_when_the_sum_overflows():
     check_finite("x", torch.tensor([3e38, 3e38]))  # finite entries whose float32 sum is inf
     with pytest.raises(ValueError, match="x: contains inf"):
         check_finite("x", torch.tensor([1.0, -float("inf")]))
+
+
+@pytest.mark.parametrize("cls", ENVS)
+def test_tensor_constants_are_buffers(cls):
+    """env.to(device) moves specs and buffers (no GPU here to run it): no constant may be a plain attribute."""
+    env = cls(batch_size=(2,), seed=0)
+    assert not [k for k, v in vars(env).items() if isinstance(v, torch.Tensor)]
+    assert len(list(env.buffers())) >= 2
