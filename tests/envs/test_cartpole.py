@@ -26,7 +26,9 @@ def test_transition_matches_eq_6_4(params):
     A, B = numpy_model(tau, nu, g)
     x = rng.uniform(-1, 1, (500, 4)) * [1.5, 2, math.pi / 6, 3]
     a = rng.uniform(-3, 3, (500, 1))
-    nxt, reward, term = env.transition(torch.as_tensor(x), torch.as_tensor(a))
+    state, action = torch.as_tensor(x), torch.as_tensor(a)
+    nxt, reward, term = env.transition(state, action)
+    assert torch.equal(state, torch.as_tensor(x)) and torch.equal(action, torch.as_tensor(a))  # inputs unchanged
     ac = np.clip(a, -amax, amax)  # the env clips; the reward uses the clipped action
     ref = x @ A.T + ac * B
     np.testing.assert_allclose(nxt.numpy(), ref, rtol=1e-12, atol=1e-14)

@@ -33,7 +33,9 @@ def test_transition_matches_the_equations():
     env = MountainCarEnv(dtype=torch.float64)
     s = _states(600, 0)
     a = np.random.default_rng(1).integers(0, 3, len(s))
-    nxt, reward, term = env.transition(torch.as_tensor(s), torch.as_tensor(a))
+    state = torch.as_tensor(s)
+    nxt, reward, term = env.transition(state, torch.as_tensor(a))
+    assert torch.equal(state, torch.as_tensor(s))  # the input state is left unchanged
     for i in range(len(s)):
         p, v, goal, r = numpy_step(s[i, 0], s[i, 1], a[i] - 1)
         np.testing.assert_allclose(nxt[i].numpy(), [p, v], rtol=0, atol=1e-15)
