@@ -1,0 +1,69 @@
+"""The closed-loop vehicle: PID tracking, state layout, per-vehicle parameters, errors."""
+
+import pytest
+import torch
+
+from auv_torchrl.auv import AUV, STATE_KEYS, VehicleParams
+
+F64 = torch.float64
+
+
+def test_pid_tracks_velocity_setpoints_without_steady_state_error():
+    auv = AUV(dtype=F64)
+    sp = torch.tensor([0.3, -0.2, 0.1, 0.0, 0.0, 0.15], dtype=F64)
+    with torch.no_grad():
+        out = auv.simulate(sp.expand(2, 400, 6).contiguous(), dt_s=0.1)
+    assert set(out.keys()) >= {"velocity", "pose", "tau"}
+    assert out["velocity"].shape == (2, 401, 6) and out["tau"].shape == (2, 400, 6)
+    torch.testing.assert_close(out["velocity"][:, -1, [0, 1, 2, 5]], sp[[0, 1, 2, 5]].expand(2, 4),
+                               atol=1e-4, rtol=0)
+
+
+def test_state_layout_and_step():
+    auv = AUV()
+    state = auv.initial_state(3, pose=torch.tensor([1.0, 2.0, 0.8, 0, 0, 0.5]))
+    assert set(state.keys()) == set(STATE_KEYS)
+    new = auv.step(state, torch.zeros(3, 6), 0.1)
+    for key in STATE_KEYS:
+        assert new[key].shape == (3, 6)
+    torch.testing.assert_close(new["pose"][:, :3], torch.tensor([1.0, 2.0, 0.8]).expand(3, 3), atol=1e-2, rtol=0)
+
+
+def test_per_vehicle_parameters_match_separate_vehicles():
+    base = VehicleParams.ictineu(dtype=F64)
+    scale = torch.ones(3, 6, dtype=F64)
+    scale[1] = 1.2
+    batched = AUV(base.expand(3).scaled(linear_damping=scale), dtype=F64)
+    sp = torch.tensor([0.4, 0.1, 0.0, 0, 0, 0.2], dtype=F64).expand(3, 60, 6).contiguous()
+    with torch.no_grad():
+        v_batch = batched.simulate(sp, 0.1)["velocity"]
+        v_one = AUV(base.scaled(linear_damping=1.2), dtype=F64).simulate(sp[:1], 0.1)["velocity"]
+        v_nom = AUV(base, dtype=F64).simulate(sp[:1], 0.1)["velocity"]
+    torch.testing.assert_close(v_batch[1], v_one[0])
+    torch.testing.assert_close(v_batch[0], v_nom[0])
+    torch.testing.assert_close(v_batch[2], v_nom[0])
+
+
+def test_float32_and_gradients_reach_the_parameters():
+    auv = AUV()
+    out = auv.simulate(torch.full((2, 20, 6), 0.2), 0.1)
+    out["pose"][:, -1, :2].sum().backward()
+    assert auv.params.linear_damping.grad[:2].abs().min() > 0
+    assert auv.params.added_mass.grad[:2].abs().min() > 0
+
+
+@pytest.mark.parametrize("bad, match", [
+    (torch.zeros(3, 5), r"setpoints: expected shape \[\.\.\., 6\]"),
+    (torch.full((3, 6), float("nan")), "setpoints: contains NaN"),
+])
+def test_bad_setpoints_raise(bad, match):
+    auv = AUV()
+    with pytest.raises(ValueError, match=match):
+        auv.step(auv.initial_state(3), bad, 0.1)
+
+
+def test_bad_parameters_raise():
+    with pytest.raises(ValueError, match="added_mass"):
+        VehicleParams.ictineu().replace(added_mass=torch.full((6,), -100.0))
+    with pytest.raises(ValueError, match="linear_damping: expected shape"):
+        VehicleParams.ictineu().replace(linear_damping=torch.zeros(5))
