@@ -53,6 +53,18 @@ class ANN(nn.Module):
         check_input(x, self.in_features, self.batch_shape)
         return self._layer(torch.tanh(self._layer(x, self.W1, self.b1)), self.W2, self.b2)
 
+    @torch.no_grad()
+    def per_sample_grads(self, x: torch.Tensor, delta: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Backpropagation of the output gradient ``delta [*S, out]`` per sample (eqs. 3.1-3.3: output
+        local gradient delta, hidden delta_h = (1 - y^2) W2^T delta, weight gradient = delta times input);
+        each entry ``[*S, *param_shape]``."""
+        y = torch.tanh(self._layer(x, self.W1, self.b1))
+        delta_h = (1 - y**2) * batched_linear(delta, self.W2.mT, len(self.batch_shape))
+        grads = {"W2": delta.unsqueeze(-1) * y.unsqueeze(-2), "W1": delta_h.unsqueeze(-1) * x.unsqueeze(-2)}
+        if self.b1 is not None:
+            grads.update(b1=delta_h, b2=delta)
+        return grads
+
 
 class SoftmaxHead(nn.Module):
     """Categorical policy over a network's outputs: Pr_i = exp(o_i) / sum_z exp(o_z) (eq. 6.3).
@@ -88,3 +100,14 @@ class SoftmaxHead(nn.Module):
 
     def mode(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs).argmax(-1)
+
+    @torch.no_grad()
+    def log_prob_and_score(self, obs: torch.Tensor, action: torch.Tensor):
+        """``(log_prob [*S], [d log pi / d theta per sample, in self.parameters() order, [*S, *param_shape]])``:
+        the output error onehot(a) - Pr (eq. 6.3) backpropagated through ``net`` (eqs. 3.1-3.3)."""
+        logits = self.net(obs)
+        logp = logits.log_softmax(-1)
+        a = action.long().unsqueeze(-1)
+        delta = torch.zeros_like(logp).scatter_(-1, a, 1.0) - logp.exp()
+        grads = self.net.per_sample_grads(obs, delta)
+        return logp.gather(-1, a).squeeze(-1), [grads[n.removeprefix("net.")] for n, _ in self.named_parameters()]

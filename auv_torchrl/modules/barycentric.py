@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -84,3 +85,14 @@ class BarycentricInterpolator(nn.Module):
         index = flat.reshape(*self.batch_shape, -1, 1).expand(*self.batch_shape, -1, self.out_features)
         picked = values.gather(nb, index).reshape(*self.batch_shape, *extra, self.out_features)
         return (weight.unsqueeze(-1) * picked).sum(-2)
+
+    @torch.no_grad()
+    def per_sample_grads(self, x: torch.Tensor, delta: torch.Tensor) -> dict[str, torch.Tensor]:
+        """d(delta . V(x))/d values per sample: the barycentric coordinates times ``delta`` (eqs. 3.8, 3.10),
+        dense ``[*S, n_1, ..., n_N, out]``."""
+        flat, weight = self.coordinates(x)
+        S = flat.shape[:-1]
+        grads = torch.zeros(*S, math.prod(self.grid_shape), self.out_features, dtype=delta.dtype)
+        index = flat.unsqueeze(-1).expand(*S, flat.shape[-1], self.out_features)
+        grads.scatter_add_(-2, index, weight.unsqueeze(-1) * delta.unsqueeze(-2))
+        return {"values": grads.reshape(*S, *self.grid_shape, self.out_features)}

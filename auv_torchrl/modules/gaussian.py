@@ -78,6 +78,25 @@ class GaussianHead(nn.Module):
     def mode(self, obs: torch.Tensor) -> torch.Tensor:
         return self.mean(obs)
 
+    @torch.no_grad()
+    def log_prob_and_score(self, obs: torch.Tensor, action: torch.Tensor):
+        """``(log_prob [*S], [d log pi / d theta per sample, in self.parameters() order, [*S, *param_shape]])``.
+
+        The mean's parameters get its ``per_sample_grads`` of the output error (a - mu) / sigma^2 (the
+        error e_t of eqs. 3.8-3.10 for the barycentric mesh); with ``learn_sigma``,
+        d log pi / d eta = (e^2 / sigma^2 - 1) / sigma * d sigma / d eta.
+        """
+        loc = self.mean(obs)
+        sigma = self._scale(loc)
+        e = action - loc
+        log_prob = (-0.5 * (e / sigma) ** 2 - sigma.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+        scores = {f"mean.{k}": g for k, g in self.mean.per_sample_grads(obs, e / sigma**2).items()}
+        if self.learn_sigma:
+            sg = torch.sigmoid(-self.eta)
+            sg = sg.reshape(*self.batch_shape, *([1] * (loc.dim() - len(self.batch_shape) - 1)), -1)
+            scores["eta"] = ((e / sigma) ** 2 - 1) / sigma * (-sg * (1 - sg))
+        return log_prob, [scores[n] for n, _ in self.named_parameters()]
+
 
 class Linear(nn.Module):
     """mu = K s with K ``[*batch_shape, out, in]`` (``a = k1 x1 + ... + k4 x4``, 6.3.2); no bias."""
@@ -94,13 +113,16 @@ class Linear(nn.Module):
         check_input(x, self.in_features, self.batch_shape)
         return batched_linear(x, self.K, len(self.batch_shape))
 
+    def per_sample_grads(self, x: torch.Tensor, delta: torch.Tensor) -> dict[str, torch.Tensor]:
+        """d(delta . K x)/dK per sample: ``delta [*S, out]`` times ``x [*S, in]``, ``[*S, out, in]``."""
+        return {"K": delta.unsqueeze(-1) * x.unsqueeze(-2)}
+
 
 class LinearGaussian(GaussianHead):
     """The actor of 3.5 / 6.3.2 / 6.4.2: N(a | K x, sigma^2), K ``[*batch_shape, out, in]``,
     initialised U(-init_bound, init_bound) ("randomly initialized", 6.3.2), or given by ``K``.
 
-    ``log_prob_and_score`` gives the analytic score: d log pi / dK = (a - Kx) x^T / sigma^2 and, with
-    ``learn_sigma``, d log pi / d eta = (e^2 / sigma^2 - 1) / sigma * d sigma / d eta.
+    Its analytic score (``log_prob_and_score``) is d log pi / dK = (a - Kx) x^T / sigma^2.
     """
 
     def __init__(self, in_features: int, out_features: int = 1, sigma2: float = 0.1, learn_sigma: bool = False,
@@ -112,18 +134,3 @@ class LinearGaussian(GaussianHead):
     @property
     def K(self) -> torch.Tensor:
         return self.mean.K
-
-    def log_prob_and_score(self, obs: torch.Tensor, action: torch.Tensor):
-        """``(log_prob [*S], [score per parameter, in self.parameters() order, each [*S, *param_shape]])``
-        for observations ``[*S, in]`` with ``S`` starting with ``batch_shape``."""
-        with torch.no_grad():
-            loc = self.mean(obs)
-            sigma = self._scale(loc)
-            e = action - loc
-            log_prob = (-0.5 * (e / sigma) ** 2 - sigma.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
-            scores = {"mean.K": (e / sigma**2).unsqueeze(-1) * obs.unsqueeze(-2)}
-            if self.learn_sigma:
-                sg = torch.sigmoid(-self.eta)
-                sg = sg.reshape(*self.batch_shape, *([1] * (loc.dim() - len(self.batch_shape) - 1)), -1)
-                scores["eta"] = ((e / sigma) ** 2 - 1) / sigma * (-sg * (1 - sg))
-        return log_prob, [scores[n] for n, _ in self.named_parameters()]

@@ -11,7 +11,7 @@ from torch import nn
 
 from auv_torchrl.objectives._base import EpisodicLoss
 from auv_torchrl.objectives.traces import (actor_parameters, check_rate, lambda_return, linear_surrogate, log_prob,
-                                           next_key, read)
+                                           next_key, read, score_tensors)
 
 
 class GPOMDPLoss(EpisodicLoss):
@@ -107,17 +107,26 @@ class GPOMDPLoss(EpisodicLoss):
                              f"got {list(tensordict.batch_size)}")
         params, _ = actor_parameters(self.actor_network)
         lp = log_prob(self.actor_network, tensordict, self.tensor_keys.action)
-        grads = torch.autograd.grad(lp.sum(), params, allow_unused=True)
+        grads = score_tensors(lp, params)
         start = self._episode_start(tensordict)
-        if not self.reset_on_episode_start:
-            start.zero_()
         reward = read(tensordict, next_key(self.tensor_keys.reward), self.batch_shape)
-        updates = []
-        for z, g in zip(self.traces(), grads):
-            shape = (*self.batch_shape, *([1] * (z.dim() - len(self.batch_shape))))
-            z.mul_(self.lmbda).masked_fill_(start.reshape(shape), 0.0)
-            if g is not None:
-                z.add_(g)
-            updates.append(reward.reshape(shape).to(z) * z)
+        updates = self.step_traces(grads, start, reward)
         self._record_episode_end(tensordict)
         return TensorDict({"loss_objective": -linear_surrogate(updates, params)}, batch_size=[])
+
+    @torch.no_grad()
+    def step_traces(self, scores: list[torch.Tensor], start: torch.Tensor, reward: torch.Tensor) -> list[torch.Tensor]:
+        """Tensor-level Algorithm 4 d): z <- lmbda z + score (z = 0 first where ``start``, if traces reset),
+        per parameter; returns the updates r z (theta <- theta + alpha r z, step e).
+
+        ``scores`` are per-run d log pi / d theta shaped like the parameters (e.g. from the policy's
+        ``log_prob_and_score``), ``start`` and ``reward`` ``[*batch_shape]``.
+        """
+        if not self.reset_on_episode_start:
+            start = torch.zeros_like(start)
+        updates = []
+        for z, g in zip(self.traces(), scores):
+            shape = (*self.batch_shape, *([1] * (z.dim() - len(self.batch_shape))))
+            z.mul_(self.lmbda).masked_fill_(start.reshape(shape), 0.0).add_(g)
+            updates.append(reward.reshape(shape).to(z) * z)
+        return updates

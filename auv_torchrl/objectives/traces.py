@@ -57,9 +57,19 @@ def per_run_scores(log_prob: torch.Tensor, params: list[torch.Tensor], batch_sha
     runs (each run's parameters only reach its own log-probability, DESIGN.md)."""
     if log_prob.shape != batch_shape:
         raise ValueError(f"log_prob: expected one transition per run, shape {list(batch_shape)}, got {list(log_prob.shape)}")
+    return flatten(score_tensors(log_prob, params), batch_shape)
+
+
+def score_tensors(log_prob: torch.Tensor, params: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Gradients of ``log_prob.sum()`` shaped like ``params`` (zeros where a parameter is unused)."""
     grads = torch.autograd.grad(log_prob.sum(), params, allow_unused=True)
-    return torch.cat([(torch.zeros_like(p) if g is None else g).reshape(*batch_shape, -1)
-                      for g, p in zip(grads, params)], -1)
+    return [torch.zeros_like(p) if g is None else g for g, p in zip(grads, params)]
+
+
+def flatten(tensors: list[torch.Tensor], batch_shape: torch.Size) -> torch.Tensor:
+    """Per-parameter tensors ``[*batch_shape, *param_shape]`` as one ``[*batch_shape, P]``, in order
+    (e.g. a policy's ``log_prob_and_score`` scores for ``LSTDQ``)."""
+    return torch.cat([t.reshape(*batch_shape, -1) for t in tensors], -1)
 
 
 def n_per_run(params: list[torch.Tensor], batch_shape: torch.Size) -> int:

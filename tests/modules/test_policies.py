@@ -108,17 +108,22 @@ def test_ensemble_per_run_gradients_equal_each_run_alone(name):
             torch.testing.assert_close(pb.grad[r], pa.grad, msg=f"{name}.{k} run {r}")
 
 
-@pytest.mark.parametrize("learn_sigma", [False, True])
-def test_linear_gaussian_analytic_score_matches_autograd(learn_sigma):
-    pol = LinearGaussian(3, 2, sigma2=0.3, learn_sigma=learn_sigma, batch_shape=(4,), dtype=torch.float64)
-    obs = torch.randn(4, 3, dtype=torch.float64)
+@pytest.mark.parametrize("name", ["softmax_ann", "gaussian_ann", "linear_gaussian", "barycentric"])
+def test_analytic_score_matches_autograd_per_sample(name):
+    """log_prob_and_score (eqs. 3.1-3.3 backprop, 3.10 barycentric coordinates, (a - Kx) x / sigma^2)
+    against autograd of each sample's log-probability."""
+    pol = policies((2,))[name].double()
+    obs = torch.rand(2, 3, 2, dtype=torch.float64) * 2.4 - 1.2     # some outside the [-1, 1] mesh
     action = pol.sample(obs)
-    lp = pol.log_prob(obs, action)
-    grads = torch.autograd.grad(lp.sum(), list(pol.parameters()))
-    lp2, scores = pol.log_prob_and_score(obs, action)
-    torch.testing.assert_close(lp2, lp.detach())
-    for g, s in zip(grads, scores):
-        torch.testing.assert_close(s, g)
+    lp, scores = pol.log_prob_and_score(obs, action)
+    torch.testing.assert_close(lp, pol.log_prob(obs, action).detach())
+    params = list(pol.parameters())
+    assert len(scores) == len(params)
+    for e in range(3):
+        grads = torch.autograd.grad(pol.log_prob(obs[:, e], action[:, e]).sum(), params)
+        for s, g, p in zip(scores, grads, params):
+            assert s.shape == (2, 3, *p.shape[1:])
+            torch.testing.assert_close(s[:, e], g)
 
 
 def test_learned_sigma_is_eq_3_5_and_starts_at_sigma2():

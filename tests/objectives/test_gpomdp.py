@@ -127,3 +127,23 @@ def test_input_unchanged_gradient_reaches_only_the_actor_and_bad_input_raises():
         GPOMDPLoss(actor, 1.5)
     with pytest.raises(ValueError, match="online_step expects"):
         GPOMDPLoss(actor, 0.9).online_step(td)
+
+
+def test_tensor_level_path_with_analytic_scores_equals_online_step():
+    """The training layer's fast path: policy.log_prob_and_score + step_traces, no TensorDict."""
+    n, T = 3, 12
+    actor = make_actor("softmax_ann", n)
+    td = random_transitions(actor, n, T, 3, seed=8)
+    via_td, fast = GPOMDPLoss(actor, lmbda=0.9), GPOMDPLoss(actor, lmbda=0.9)
+    ended = torch.zeros(n, dtype=torch.bool)
+    for t in range(T):
+        step = td[:, t]
+        via_td.online_step(step)
+        _, scores = actor.policy.log_prob_and_score(step["observation"], step["action"])
+        start = ended | step["is_init"].squeeze(-1)
+        updates = fast.step_traces(scores, start, step["next", "reward"].squeeze(-1))
+        ended = step["next", "done"].squeeze(-1)
+        for z_td, z_fast in zip(via_td.traces(), fast.traces()):
+            torch.testing.assert_close(z_td, z_fast)
+        for u, z in zip(updates, fast.traces()):
+            torch.testing.assert_close(u, step["next", "reward"].reshape(n, *[1] * (z.dim() - 1)) * z)

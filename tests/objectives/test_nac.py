@@ -137,11 +137,11 @@ def test_statistics_follow_eqs_2_49_to_2_53_by_hand():
         torch.testing.assert_close(core.b, b)
 
 
-def transitions(actor, n, T, seed, n_obs=4):
+def transitions(actor, n, T, seed, n_obs=4, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(n, T + 1, n_obs, generator=g) * 0.1
+    obs = torch.randn(n, T + 1, n_obs, generator=g, dtype=dtype) * 0.1
     td = TensorDict({"observation": obs[:, :-1],
-                     "next": {"observation": obs[:, 1:], "reward": -torch.rand(n, T, 1, generator=g),
+                     "next": {"observation": obs[:, 1:], "reward": -torch.rand(n, T, 1, generator=g, dtype=dtype),
                               "done": torch.rand(n, T, 1, generator=g) < 0.1}}, [n, T])
     td["next", "terminated"] = td["next", "done"] & (torch.rand(n, T, 1, generator=g) < 0.5)
     with torch.no_grad():
@@ -202,3 +202,28 @@ def test_input_unchanged_gradient_reaches_only_the_actor_and_bad_input_raises():
         NACLoss(actor, torch.nn.Identity())
     with pytest.raises(ValueError, match="beta"):
         NACLoss(actor, QuadraticFeatures(4), beta=2.0)
+
+
+def test_tensor_level_core_with_analytic_scores_equals_the_loss():
+    """The training layer's fast path: LSTDQ.step on flattened log_prob_and_score scores."""
+    from auv_torchrl.objectives.traces import flatten
+    n, T = 3, 40
+    actor = PolicyActor(LinearGaussian(4, 1, learn_sigma=True, batch_shape=(n,), dtype=torch.float64))
+    td = transitions(actor, n, T, seed=6, dtype=torch.float64)
+    loss = NACLoss(actor, QuadraticFeatures(4), epsilon=math.pi / 4)
+    core = LSTDQ(11, 5, (n,), epsilon=math.pi / 4, dtype=torch.float64)
+    feats = QuadraticFeatures(4)
+    ended = torch.zeros(n, dtype=torch.bool)
+    for t in range(T):
+        step = td[:, t]
+        out = loss(step)
+        _, scores = actor.policy.log_prob_and_score(step["observation"], step["action"])
+        fast = core.step(feats(step["observation"]), feats(step["next", "observation"]), flatten(scores, (n,)),
+                         step["next", "reward"].squeeze(-1), step["next", "terminated"].squeeze(-1), ended)
+        ended = step["next", "done"].squeeze(-1)
+        torch.testing.assert_close(loss.lstdq.A, core.A)
+        torch.testing.assert_close(loss.lstdq.b, core.b)
+        assert torch.equal(out["stepped"], fast["stepped"])
+        if t >= 2 * 16:            # before A has full rank (D = 16) the solve amplifies rounding differences
+            for key in ("w", "v"):
+                torch.testing.assert_close(out[key], fast[key])
