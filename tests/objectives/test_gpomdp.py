@@ -147,3 +147,30 @@ def test_tensor_level_path_with_analytic_scores_equals_online_step():
             torch.testing.assert_close(z_td, z_fast)
         for u, z in zip(updates, fast.traces()):
             torch.testing.assert_close(u, step["next", "reward"].reshape(n, *[1] * (z.dim() - 1)) * z)
+
+
+def test_a_plain_torchrl_probabilistic_actor_gives_the_same_gradient():
+    """GPOMDPLoss only needs get_dist: a ProbabilisticActor with the same linear mean and sigma agrees."""
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import IndependentNormal, ProbabilisticActor
+
+    ours = PolicyActor(LinearGaussian(3, 2, sigma2=0.2, dtype=torch.float64))
+    linear = torch.nn.Linear(3, 2, bias=False, dtype=torch.float64)
+    with torch.no_grad():
+        linear.weight.copy_(ours.policy.mean.K)
+
+    class LocScale(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.linear = linear
+
+        def forward(self, obs):
+            loc = self.linear(obs)
+            return loc, torch.full_like(loc, 0.2 ** 0.5)
+
+    plain = ProbabilisticActor(TensorDictModule(LocScale(), ["observation"], ["loc", "scale"]), in_keys=["loc", "scale"],
+                               distribution_class=IndependentNormal, return_log_prob=True)
+    td = random_transitions(ours, 4, 9, 3, seed=9)
+    (g_ours,) = torch.autograd.grad(GPOMDPLoss(ours, 0.9)(td)["loss_objective"], [ours.policy.mean.K])
+    (g_plain,) = torch.autograd.grad(GPOMDPLoss(plain, 0.9)(td)["loss_objective"], [linear.weight])
+    torch.testing.assert_close(g_plain, g_ours)
