@@ -82,6 +82,7 @@ class CartPoleEnv(EpisodicEnv):
         G = torch.zeros(5, 9, dtype=torch.float64)
         G[:4, :4], G[4, :4], G[:4, 4:8], G[4, 8] = A.T, B, -Qt, -float(R)
         self.register_buffer("_G", G.to(self.device, dtype))
+        self.register_buffer("_ones", torch.ones(5, 1, dtype=dtype, device=self.device))  # row sums by matmul: faster
         self.register_buffer("_bounds", torch.tensor([p_max, theta_max], dtype=dtype, device=self.device))
         self.R, self.p_max, self.theta_max, self.action_max = float(R), float(p_max), float(theta_max), float(action_max)
         b = self.batch_size
@@ -101,7 +102,7 @@ class CartPoleEnv(EpisodicEnv):
         z = torch.cat([state, a], -1)
         out = z @ self._G
         next_state = out[..., :4]
-        reward = (out[..., 4:] * z).sum(-1, keepdim=True)
+        reward = (out[..., 4:] * z) @ self._ones
         # p and theta are coordinates 0 and 2
         terminated = (next_state[..., ::2].abs() > self._bounds).any(-1, keepdim=True)
         return next_state, reward, terminated
