@@ -1,0 +1,279 @@
+"""CableTrackingEnv: specs, rewards and terminations at their boundaries (6.2.1, 6.4.2), the surge
+rule, long runs (6.4.5), altitude changes (6.4.6), the reality gap, seeding, gymnasium."""
+
+import math
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from auv_torchrl.envs.cable_tracking import LAYOUTS, CableTrackingEnv, RealityGap, make_layout
+from auv_torchrl.envs.cable_tracking.camera import PinholeCamera
+from auv_torchrl.envs.cable_tracking.env import SEABED_DEPTH_M, ZONE_THETA, ZONE_X_G
+
+W = PinholeCamera().half_width
+NO_GAP = dict(damping_std=0.0, added_mass_std=0.0, tau_p_std=0.0, theta_noise_deg=0.0, x_g_noise=0.0,
+              drop_prob=0.0, current_mps=0.0)
+
+
+def pose(td):
+    return CableTrackingEnv.vehicle_state(td["state"])["pose"]
+
+
+def surge(td):
+    return CableTrackingEnv.vehicle_state(td["state"])["velocity"][..., 0]
+
+
+def proportional(obs, k=(2.0, 0.5, 2.0, 0.3)):
+    """A hand-written P(D) controller: sway towards the cable (x_g > 0: it lies to starboard) and
+    yaw towards its heading (Theta > 0: it veers to starboard)."""
+    theta, dtheta, x_g, dx_g = obs.unbind(-1)
+    return torch.stack([k[0] * x_g + k[1] * dx_g, k[2] * theta + k[3] * dtheta], -1).clamp(-1, 1)
+
+
+def run(env, policy, steps, td=None):
+    """Step without auto-reset until every element is done; returns the "next" tensordicts."""
+    td = env.reset() if td is None else td
+    out = []
+    for _ in range(steps):
+        td["action"] = policy(td["observation"])
+        nxt = env.step(td)["next"]
+        out.append(nxt)
+        td = nxt
+        if nxt["done"].all():
+            break
+    return out
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(batch_size=()), dict(batch_size=(3,), reward="continuous"), dict(batch_size=(2, 2), long_run=True),
+    dict(batch_size=(2,), reality_gap=RealityGap(), layout="chicane_left", dtype=torch.float64),
+])
+def test_check_env_specs(kwargs):
+    check_env_specs(CableTrackingEnv(seed=0, **kwargs))
+
+
+def test_start_law_puts_cable_anywhere_in_image():
+    env = CableTrackingEnv(batch_size=(256,), seed=0)
+    obs = env.reset()["observation"]
+    assert env.reset()["cable_visible"].all()
+    theta, x_g = obs[:, 0], obs[:, 2]
+    assert theta.abs().max() <= math.radians(45.0) + 1e-6 and theta.abs().max() > math.radians(40.0)
+    assert x_g.abs().max() <= 0.9 * W + 1e-6 and x_g.abs().max() > 0.8 * W
+    assert (obs[:, [1, 3]] == 0).all()
+
+
+def test_same_seed_same_numbers_and_batch_independence():
+    def first(batch, seed):
+        env = CableTrackingEnv(batch_size=(batch,), seed=seed, reality_gap=RealityGap(seed=4))
+        return torch.stack([n["observation"][0] for n in run(env, lambda o: torch.full((batch, 2), 0.3), 20)])
+
+    a, b = first(1, 7), first(5, 7)
+    assert torch.equal(a, b)  # vehicle 0 is the same alone or among 5
+    assert not torch.equal(a, first(1, 8))
+
+
+def test_discrete_reward_follows_zone_and_loss():
+    env = CableTrackingEnv(batch_size=(64,), seed=1)
+    steps = run(env, lambda o: torch.rand(64, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1, 60)
+    alive = torch.ones(64, dtype=torch.bool)
+    for nxt in steps:
+        obs, r = nxt["observation"], nxt["reward"].squeeze(-1)
+        lost = nxt["terminated"].squeeze(-1)
+        zone = (obs[:, 2].abs() <= ZONE_X_G) & (obs[:, 0].abs() <= ZONE_THETA)
+        expect = torch.where(lost, -10.0, torch.where(zone, 0.0, -1.0))
+        assert torch.equal(r[alive], expect[alive])
+        assert torch.equal(lost, ~nxt["cable_visible"].squeeze(-1))
+        alive &= ~nxt["done"].squeeze(-1)
+    assert not alive.all()  # random actions lose some cables
+
+
+@pytest.mark.parametrize("x_g, theta_deg, zone", [(0.15, 15.0, True), (-0.15, -15.0, True), (0.1501, 0.0, False),
+                                                  (0.0, 15.01, False), (0.0, -15.01, False)])
+def test_zone_boundaries(x_g, theta_deg, zone):
+    obs = torch.tensor([math.radians(theta_deg), 0.0, x_g, 0.0], dtype=torch.float64)
+    assert bool(CableTrackingEnv.in_zone(obs)) is zone
+
+
+def test_continuous_rewards_quadratic_on_state_and_action():
+    env = CableTrackingEnv(batch_size=(32,), seed=2, reward="continuous")
+    td = env.reset()
+    a = torch.rand(32, 2, generator=torch.Generator().manual_seed(1)) * 3 - 1.5  # some outside [-1, 1]
+    td["action"] = a
+    nxt = env.step(td)["next"]
+    th, dth, x, dx = td["observation"].unbind(-1)
+    u = a.clamp(-1, 1)
+    sway = -(1.1 * x**2 + 0.2 * dx**2 + 0.01 * u[:, 0] ** 2)
+    yaw = -(2.0 * th**2 + 0.25 * dth**2 + 0.01 * u[:, 1] ** 2)
+    assert torch.allclose(nxt["reward_sway"].squeeze(-1), sway)
+    assert torch.allclose(nxt["reward_yaw"].squeeze(-1), yaw)
+    assert torch.allclose(nxt["reward"].squeeze(-1), sway + yaw)
+    assert torch.equal(nxt["observation_sway"], nxt["observation"][:, 2:])
+    assert torch.equal(nxt["observation_yaw"], nxt["observation"][:, :2])
+
+
+def test_cable_lost_where_geometry_says_and_priced():
+    # centred and aligned over the straight cable (along world x), full sway to starboard: the cable
+    # leaves the image (both edges needed) once the lateral offset passes h W - t / 2
+    env = CableTrackingEnv(batch_size=(1,), seed=0, reward="continuous", start_heading_deg=0.0, start_fraction=0.0)
+    steps = run(env, lambda o: torch.tensor([[1.0, 0.0]]), 40)
+    k = next(i for i, s in enumerate(steps) if bool(s["done"]))
+    edge = 0.8 * W - env.layout.thickness_m / 2
+
+    def offset(s):
+        return float(pose(s)[0, 1])  # the cable is the x axis: lateral offset = y
+
+    assert bool(steps[k]["terminated"]) and not bool(steps[k]["truncated"])
+    assert offset(steps[k]) > edge - 1e-3 and offset(steps[k - 1]) < edge + 1e-3
+    prev = steps[k - 1]["observation"][0]
+    cost = 1.1 * prev[2] ** 2 + 0.2 * prev[3] ** 2 + 0.01
+    remaining = env.max_steps - (k + 1) + 1
+    assert float(steps[k]["reward_sway"]) == pytest.approx(-remaining * float(cost), rel=1e-5)
+
+
+def test_truncation_at_150_steps_and_surge_rule():
+    env = CableTrackingEnv(batch_size=(2,), seed=0, start_heading_deg=0.0, start_fraction=0.0)
+    steps = run(env, lambda o: proportional(o), 150)
+    assert not any(bool(s["done"].any()) for s in steps[:-1])
+    assert steps[-1]["truncated"].all() and not steps[-1]["terminated"].any()
+    # in the zone: surge at 0.3 m/s (after the PID's rise), 15 s of it along the cable
+    assert float(surge(steps[-1])[0]) == pytest.approx(0.3, abs=0.01)
+    assert float(pose(steps[-1])[0, 0] - pose(steps[0])[0, 0]) > 3.5
+    # outside the zone (cable at the image edge, no action): no surge
+    env = CableTrackingEnv(batch_size=(16,), seed=0)
+    td = env.reset()
+    outside = ~CableTrackingEnv.in_zone(td["observation"])
+    assert outside.any() and not outside.all()
+    out = run(env, lambda o: torch.zeros(16, 2), 30, td)
+    assert (surge(out[-1])[outside].abs() < 0.02).all()
+    assert (surge(out[-1])[~outside] > 0.25).all()
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_proportional_controller_tracks_every_layout(layout):
+    # long-run mode from the start corner: every vehicle follows the whole (6 m) cable to its end
+    env = CableTrackingEnv(make_layout(layout, length_m=6.0), batch_size=(6,), seed=3, long_run=True)
+    steps = run(env, proportional, 300)
+    done = torch.stack([s["done"].squeeze(-1) for s in steps])
+    first = done.float().argmax(0)
+    assert done.any(0).all()
+    ended = torch.stack([steps[int(f)]["truncated"][i, 0] for i, f in enumerate(first)])
+    assert ended.all()  # ended by completing the run, not by losing the cable
+    end_xy = torch.stack([pose(steps[int(f)])[i, :2] for i, f in enumerate(first)]).double()
+    s = env.layout.progress(end_xy)
+    assert (s >= env.layout.length_m - env.end_margin_m - 1e-6).all()
+
+
+def test_proportional_controller_beats_doing_nothing_from_random_starts():
+    env = CableTrackingEnv(batch_size=(32,), seed=5)
+
+    def ret(policy):
+        env.set_seed(5)
+        total, alive, lost = torch.zeros(32), torch.ones(32, dtype=torch.bool), torch.zeros(32, dtype=torch.bool)
+        for nxt in run(env, policy, 150):
+            total += nxt["reward"].squeeze(-1) * alive
+            lost |= nxt["terminated"].squeeze(-1) & alive
+            alive &= ~nxt["done"].squeeze(-1)
+        return total, lost
+
+    p_ret, p_lost = ret(proportional)
+    z_ret, _ = ret(lambda o: torch.zeros(o.shape[0], 2))
+    assert not p_lost.any()  # never loses the cable
+    assert p_ret.mean() > z_ret.mean() + 20
+
+
+def test_long_run_turns_180_and_goes_back():
+    env = CableTrackingEnv(make_layout("straight", length_m=4.0), batch_size=(1,), seed=0, long_run=True)
+    steps = run(env, proportional, 300)
+    k = next(i for i, s in enumerate(steps) if bool(s["done"]))
+    assert bool(steps[k]["truncated"])
+    end = pose(steps[k])[0]
+    td = env.reset(steps[k].clone().set("_reset", torch.ones(1, 1, dtype=torch.bool)))
+    start = pose(td)[0]
+    assert torch.allclose(start[:2], end[:2]) and float(start[5] - end[5]) == pytest.approx(math.pi)
+    back = run(env, proportional, 300, td)
+    k2 = next(i for i, s in enumerate(back) if bool(s["done"]))
+    assert bool(back[k2]["truncated"])
+    assert float(env.layout.progress(pose(back[k2])[:, :2].double())) <= env.end_margin_m + 1e-6
+
+
+def test_altitude_change_mid_run():
+    env = CableTrackingEnv(batch_size=(2,), seed=0, long_run=True, long_run_max_steps=2000)
+    td = env.reset()
+    steps = run(env, proportional, 20, td)
+    env.set_altitude(1.2)
+    steps = run(env, proportional, 80, steps[-1])
+    altitude = SEABED_DEPTH_M - pose(steps[-1])[:, 2]
+    assert torch.allclose(altitude, torch.full((2,), 1.2), atol=0.02)
+    assert not any(bool(s["terminated"].any()) for s in steps)
+
+
+def test_partial_reset_keeps_the_others():
+    env = CableTrackingEnv(batch_size=(3,), seed=0)
+    nxt = run(env, proportional, 5)[-1]
+    mask = torch.tensor([[False], [True], [False]])
+    out = env.reset(nxt.clone().set("_reset", mask))
+    assert torch.equal(out["state"][[0, 2]], nxt["state"][[0, 2]])
+    assert int(out["step_count"][1]) == 0 and not torch.equal(out["state"][1], nxt["state"][1])
+
+
+def test_reality_gap_delay_noise_drops():
+    # delay only: the observation at t + 1 is the true measurement at t
+    env = CableTrackingEnv(batch_size=(4,), seed=0, reality_gap=RealityGap(**NO_GAP, delay_frames=1))
+    ref = CableTrackingEnv(batch_size=(4,), seed=0)
+    a_steps = run(env, lambda o: torch.full((4, 2), 0.2), 6)
+    b_steps = run(ref, lambda o: torch.full((4, 2), 0.2), 6)
+    for t in range(1, 6):
+        assert torch.allclose(a_steps[t]["observation"][:, [0, 2]], b_steps[t - 1]["observation"][:, [0, 2]], atol=1e-6)
+    # noise and drops: reported minus true has the configured std; a drop repeats the measurement
+    gap = RealityGap(**{**NO_GAP, "theta_noise_deg": 3.0, "x_g_noise": 0.02, "drop_prob": 0.2}, delay_frames=0)
+    env = CableTrackingEnv(batch_size=(400,), seed=1, reality_gap=gap, dtype=torch.float64, start_fraction=0.5)
+    td = env.reset()
+    td["action"] = torch.zeros(400, 2, dtype=torch.float64)
+    nxt = env.step(td)["next"]
+    p = pose(nxt)
+    view = env.camera.view(env._segments, p[:, :2], p[:, 5], SEABED_DEPTH_M - p[:, 2], env.layout.thickness_m)
+    err_x = nxt["observation"][:, 2] - view.x_g
+    kept = nxt["observation"][:, 2] == td["observation"][:, 2]
+    assert 0.12 < kept.double().mean() < 0.28
+    assert float(err_x[~kept].std()) == pytest.approx(0.02, rel=0.2)
+    err_t = nxt["observation"][~kept, 0] - view.theta[~kept]
+    assert float(err_t.std()) == pytest.approx(math.radians(3.0), rel=0.2)
+
+
+def test_reality_gap_vehicles_differ_and_are_seeded():
+    a = RealityGap(seed=3).vehicle((4,), torch.float32, "cpu")
+    b = RealityGap(seed=3).vehicle((2,), torch.float32, "cpu")
+    assert torch.equal(a.params.linear_damping[:2], b.params.linear_damping)
+    assert not torch.equal(a.params.linear_damping[0], a.params.linear_damping[1])
+    assert torch.allclose(a.current_world_mps.norm(dim=-1), torch.full((4,), 0.05))
+
+
+def test_gymnasium_make():
+    env = gymnasium.make("auv_torchrl/CableTracking-v0")
+    o1, _ = env.reset(seed=11)
+    o2, _ = env.reset(seed=11)
+    assert np.array_equal(o1, o2) and env.observation_space.contains(o1)
+    obs, reward, terminated, truncated, info = env.step(np.array([0.1, -0.1], dtype=np.float32))
+    assert env.observation_space.contains(obs) and reward in (0.0, -1.0, -10.0)
+    assert set(info) == {"reward_sway", "reward_yaw", "cable_visible"}
+    from gymnasium.utils.env_checker import check_env
+    check_env(gymnasium.make("auv_torchrl/CableTracking-v0", reward="continuous").unwrapped)
+
+
+def test_bad_input_raises():
+    env = CableTrackingEnv(batch_size=(2,), seed=0)
+    td = env.reset()
+    td["action"] = torch.tensor([[0.0, float("nan")], [0.0, 0.0]])
+    with pytest.raises(ValueError, match="action"):
+        env.step(td)
+    with pytest.raises(ValueError, match="reward"):
+        CableTrackingEnv(reward="shaped")
+    with pytest.raises(ValueError, match="altitude_m"):
+        env.set_altitude(-1.0)
+    with pytest.raises(ValueError, match="drop_prob"):
+        RealityGap(drop_prob=1.0)
+    with pytest.raises(ValueError, match="end_margin_m"):
+        CableTrackingEnv(make_layout("straight", length_m=0.8))
