@@ -52,6 +52,11 @@ class QLearning(nn.Module):
         if not bool((self.high > self.low).all()):
             raise ValueError(f"high: must exceed low in every dim, got low={list(low)}, high={list(high)}")
         self.register_buffer("table", torch.empty(*self.batch_shape, *self.grid_shape, self.n_actions, dtype=dtype))
+        n = torch.tensor(self.grid_shape)
+        self.register_buffer("_cells_per_unit", n / (self.high - self.low), persistent=False)
+        self.register_buffer("_max_index", n - 1, persistent=False)
+        self.register_buffer("_strides", torch.tensor([*self.grid_shape[1:], 1]).flip(0).cumprod(0).flip(0),
+                             persistent=False)
         self.reset(streams)
 
     def reset(self, streams: BatchedStreams | None = None) -> None:
@@ -76,11 +81,9 @@ class QLearning(nn.Module):
                              f"{', ' if nb else ''}..., {nd}], got {list(obs.shape)}")
         if not torch.isfinite(obs).all():
             raise ValueError("observation: contains NaN or inf")
-        n = torch.tensor(self.grid_shape)
-        frac = (obs.double() - self.low) / (self.high - self.low)
-        idx = torch.minimum((frac * n).floor().long().clamp_(min=0), n - 1)
-        strides = torch.tensor([*self.grid_shape[1:], 1]).flip(0).cumprod(0).flip(0)
-        return (idx * strides).sum(-1)
+        scaled = (obs - self.low.to(obs.dtype)) * self._cells_per_unit.to(obs.dtype)
+        idx = torch.minimum(scaled.floor_().long().clamp_(min=0), self._max_index)
+        return (idx * self._strides).sum(-1)
 
     def _gather(self, cell: torch.Tensor) -> torch.Tensor:
         nb = len(self.batch_shape)
