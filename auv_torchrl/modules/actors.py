@@ -20,7 +20,8 @@ class PolicyActor(TensorDictModuleBase):
     batch, DESIGN.md) or else from torch's global generator; under MODE / MEAN / DETERMINISTIC it
     takes the policy's mode (mean or argmax). ``action_log_prob`` is summed over the action dims.
     ``get_dist(td)`` returns the torch distribution (batch shape ``[*B]``), as ``ProbabilisticActor``
-    does, so ``GPOMDPLoss`` / ``NACLoss`` take either.
+    does, so ``GPOMDPLoss`` / ``NACLoss`` take either. A ``SoftmaxHead`` writes integer actions: use
+    a categorical action spec (``GymEnv(..., categorical_action_encoding=True)``).
 
     Example:
         >>> from auv_torchrl.modules import LinearGaussian, PolicyActor

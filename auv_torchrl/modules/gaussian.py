@@ -120,7 +120,8 @@ class Linear(nn.Module):
 
 class LinearGaussian(GaussianHead):
     """The actor of 3.5 / 6.3.2 / 6.4.2: N(a | K x, sigma^2), K ``[*batch_shape, out, in]``,
-    initialised U(-init_bound, init_bound) ("randomly initialized", 6.3.2), or given by ``K``.
+    initialised U(-init_bound, init_bound) ("randomly initialized", 6.3.2) from per-run ``streams``
+    when given.
 
     Its analytic score (``log_prob_and_score``) is d log pi / dK = (a - Kx) x^T / sigma^2.
     """

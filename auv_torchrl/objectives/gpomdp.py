@@ -21,7 +21,10 @@ class GPOMDPLoss(EpisodicLoss):
     the lambda-discounted reward-to-go G_t = sum_{k>=t} lmbda^{k-t} r_{k+1} inside the episode. Its
     gradient is minus the sum over the batch of the online updates r_{t+1} z_{t+1} for fixed theta
     (with z = 0 at the batch start), so ``SGD(lr=alpha)`` reproduces Algorithm 4. Traces are cut at
-    episode ends: ``("next", "done")`` at t, or ``"is_init"`` at t + 1 when present.
+    episode ends: ``("next", "done")`` at t, or ``"is_init"`` at t + 1 when present. In expectation
+    the update is sum_k lmbda^-k dJ/dtheta_k, J = E[sum_t lmbda^t r_{t+1}] and theta_k the parameters
+    of the policy at step k (the likelihood-ratio identity); at lmbda = 1 it is the exact gradient of
+    the expected return, below 1 the thesis's biased, lower-variance estimate (2.6.2).
 
     Online form, ``online_step(td[*R])`` with R the actor's ``batch_shape`` (one transition per run):
     keeps z per parameter in the module's buffers (state_dict), resets it when the previous transition

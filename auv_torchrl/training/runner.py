@@ -8,9 +8,10 @@ env resets on its own when its episode ends); a run stops learning and recording
 ``episodes`` episodes. The step path calls the task's pure-tensor dynamics and the learner's
 tensor-level update: no TensorDict, no Python loop over runs.
 
-A *task* (episodic dynamics) provides ``max_steps``, ``n_start`` (uniforms per start state),
-``start(u[k, n_start]) -> state[k, *]`` and ``step(state, action) -> (next_state, reward,
-terminated)``. A *learner* provides ``n_uniforms`` (uniforms per action), ``act(obs, u[runs, envs, n_uniforms]) ->
+A *task* (episodic dynamics; the benchmark envs ``MountainCarEnv`` and ``CartPoleEnv`` are tasks)
+provides ``max_steps``, ``obs_dim`` (uniforms per start state), ``start_states(u[k, obs_dim]) ->
+state[k, obs_dim]`` and ``transition(state, action) -> (next_state, reward[..., 1],
+terminated[..., 1])``. A *learner* provides ``n_uniforms`` (uniforms per action), ``act(obs, u[runs, envs, n_uniforms]) ->
 action``, ``update(obs, action, reward, next_obs, terminated, done, active)`` (one online step of
 every run whose ``active[runs]`` flag is set; ``done`` ends the transition's episode) and
 ``state_dict`` / ``load_state_dict``. The state is the observation (fully observed benchmarks).
@@ -34,11 +35,11 @@ METRICS = ("steps", "return")
 
 class Task(Protocol):
     max_steps: int
-    n_start: int
+    obs_dim: int
 
-    def start(self, u: torch.Tensor) -> torch.Tensor: ...
+    def start_states(self, u: torch.Tensor) -> torch.Tensor: ...
 
-    def step(self, state: torch.Tensor, action: torch.Tensor): ...
+    def transition(self, state: torch.Tensor, action: torch.Tensor): ...
 
 
 class Learner(Protocol):
@@ -62,6 +63,11 @@ class RunResult:
     finished: bool
 
 
+def init_streams(runs: int, seed: int, first_run: int = 0, block: int = 4096) -> BatchedStreams:
+    """Per-run streams for a learner's initial parameters, disjoint from the runner's streams."""
+    return BatchedStreams((runs,), 2 * seed + 1, first=first_run, block=block)
+
+
 class BatchedRunner:
     """Runs ``runs`` independent learners (one batch) until each has ``episodes`` episodes.
 
@@ -71,44 +77,53 @@ class BatchedRunner:
         runs: independent runs; ``first_run``: index of the first (run r of a larger experiment
             is ``runs=1, first_run=r``).
         episodes: episodes per run (summed over the run's envs).
-        seed: experiment seed; run r's streams are seeded from ``(seed, r * envs + m)``.
+        seed: experiment seed; run r's env streams are seeded from ``(2 seed, r * envs + m)``
+            (``init_streams`` uses ``2 seed + 1``: the two never overlap).
         envs: env copies per run.
         metric: ``"steps"`` (episode length, 6.1) or ``"return"`` (summed reward, 6.3).
         block: batched steps whose action uniforms are drawn at once (speed only; every run
             draws the same amount per step, so the streams stay per-run).
+        compile: ``torch.compile`` the transition (several times faster at full scale after a
+            ~10 s warm-up; fused float kernels may round differently from eager mode).
     """
 
     def __init__(self, task: Task, learner: Learner, *, runs: int, episodes: int, seed: int = 0,
-                 envs: int = 1, first_run: int = 0, metric: str = "steps", block: int = 256):
+                 envs: int = 1, first_run: int = 0, metric: str = "steps", block: int = 256,
+                 compile: bool = False):
         for name, v in (("runs", runs), ("episodes", episodes), ("envs", envs), ("block", block)):
             if int(v) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {v}")
         if metric not in METRICS:
             raise ValueError(f"metric: must be one of {METRICS}, got {metric!r}")
-        if block * learner.n_uniforms > 4096:
-            raise ValueError(f"block: {block} steps x {learner.n_uniforms} uniforms exceed the stream block 4096")
+        per_step = learner.n_uniforms + task.obs_dim
+        if block * per_step > 4096:
+            raise ValueError(f"block: {block} steps x {per_step} uniforms exceed the stream block 4096")
         self.task, self.learner = task, learner
         self.runs, self.episodes, self.envs, self.metric, self.block = runs, episodes, envs, metric, block
         self.seed, self.first_run = seed, first_run
-        self.streams = BatchedStreams((runs, envs), seed, first=first_run * envs)
+        self.streams = BatchedStreams((runs, envs), 2 * seed, first=first_run * envs)
         shape = (runs, envs)
-        first = self._starts(torch.ones(shape, dtype=torch.bool))
-        self.obs = first.reshape(*shape, *first.shape[1:])
+        self.obs = task.start_states(self.streams.uniform(task.obs_dim))
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_ret = torch.zeros(shape, dtype=torch.float64)
         self.ep_count = torch.zeros(runs, dtype=torch.long)
-        self.curves = torch.full((runs, episodes), float("nan"), dtype=torch.float64)
+        # a spare last column takes the writes of envs whose episode did not end (no sync needed)
+        self._curves = torch.full((runs, episodes + 1), float("nan"), dtype=torch.float64)
         self.step_count = 0
         self._u = None
+        self._rows = torch.arange(runs)[:, None].expand(shape)
+        if compile:
+            self._transition = torch.compile(self._transition, dynamic=False)
 
-    def _starts(self, mask: torch.Tensor) -> torch.Tensor:
-        u = self.streams.uniform(self.task.n_start, mask=mask)
-        return self.task.start(u[mask])
+    @property
+    def curves(self) -> torch.Tensor:
+        """``[runs, episodes]``; NaN where an episode has not ended yet."""
+        return self._curves[:, :-1]
 
     def _state(self) -> dict:
         return {"learner": self.learner.state_dict(), "streams": self.streams.state_dict(),
                 "obs": self.obs, "ep_len": self.ep_len, "ep_ret": self.ep_ret, "ep_count": self.ep_count,
-                "curves": self.curves, "step_count": self.step_count, "u": self._u,
+                "curves": self._curves, "step_count": self.step_count, "u": self._u,
                 "config": self._config()}
 
     def _config(self) -> dict:
@@ -126,54 +141,64 @@ class BatchedRunner:
             raise ValueError(f"checkpoint {path}: configuration {state['config']} differs from {self._config()}")
         self.learner.load_state_dict(state["learner"])
         self.streams.load_state_dict(state["streams"])
-        for k in ("obs", "ep_len", "ep_ret", "ep_count", "curves"):
+        for k in ("obs", "ep_len", "ep_ret", "ep_count"):
             setattr(self, k, state[k].clone())
+        self._curves = state["curves"].clone()
         self.step_count, self._u = state["step_count"], state["u"]
 
+    def _step(self) -> None:
+        """One transition of every env: act, learn, record the episodes that end, restart them.
+        Every env draws its action and a candidate start state each step (used only if its
+        episode ends), so the step needs no host sync and each stream stays per-run."""
+        k = self.step_count % self.block
+        if k == 0:
+            self._u = self.streams.uniform(self.block, self.learner.n_uniforms + self.task.obs_dim)
+        self._transition(self._u[:, :, k])
+        self.step_count += 1
+
+    def _transition(self, u: torch.Tensor) -> None:
+        n_u = self.learner.n_uniforms
+        obs, active = self.obs, self.ep_count < self.episodes
+        action = self.learner.act(obs, u[..., :n_u])
+        next_obs, reward, terminated = self.task.transition(obs, action)
+        reward, terminated = reward[..., 0], terminated[..., 0]
+        self.ep_len += 1
+        self.ep_ret += reward
+        done = terminated | (self.ep_len >= self.task.max_steps)
+        self.learner.update(obs, action, reward, next_obs, terminated, done, active)
+        # episodes ending together in one run take consecutive slots in env order
+        slot = self.ep_count[:, None] + done.cumsum(1) - 1
+        keep = done & (slot < self.episodes) & active[:, None]
+        value = self.ep_len if self.metric == "steps" else self.ep_ret
+        self._curves[self._rows, torch.where(keep, slot, self.episodes)] = value.to(torch.float64)
+        self.ep_count += keep.sum(1)
+        self.obs = torch.where(done[..., None], self.task.start_states(u[..., n_u:]), next_obs)
+        self.ep_len.masked_fill_(done, 0)
+        self.ep_ret.masked_fill_(done, 0.0)
+
     def run(self, *, checkpoint: str | os.PathLike | None = None, checkpoint_every: int = 50_000,
-            resume: bool = False, until_step: int | None = None, progress: bool | str = False) -> RunResult:
+            resume: bool = False, until_step: int | None = None, progress: bool | str = False,
+            check_every: int = 64) -> RunResult:
         """Step until every run has its episodes (or ``until_step`` batched steps, e.g. to split a
         long run over sessions), checkpointing to ``checkpoint`` every ``checkpoint_every``
-        batched steps and at the end; ``resume`` continues from an existing checkpoint, bit for bit."""
+        batched steps and at the end; ``resume`` continues from an existing checkpoint, bit for bit.
+        Whether runs remain is checked every ``check_every`` steps (finished runs neither learn
+        nor record, so the extra steps change nothing)."""
         if resume and checkpoint is not None and Path(checkpoint).exists():
             self.load(checkpoint)
-        task, learner, E, M = self.task, self.learner, self.episodes, self.envs
-        active = self.ep_count < E
-        bar = tqdm(total=self.runs * E, initial=int(self.ep_count.sum()), disable=not progress,
+        bar = tqdm(total=self.runs * self.episodes, initial=int(self.ep_count.sum()), disable=not progress,
                    desc=progress if isinstance(progress, str) else None, unit="ep", mininterval=1.0)
+        remaining = bool((self.ep_count < self.episodes).any())
         try:
-            while bool(active.any()) and (until_step is None or self.step_count < until_step):
-                k = self.step_count % self.block
-                if k == 0:
-                    self._u = self.streams.uniform(self.block, learner.n_uniforms)
-                obs = self.obs
-                action = learner.act(obs, self._u[:, :, k])
-                next_obs, reward, terminated = task.step(obs, action)
-                self.ep_len += 1
-                self.ep_ret += reward
-                done = terminated | (self.ep_len >= task.max_steps)
-                learner.update(obs, action, reward, next_obs, terminated, done, active)
-                self.step_count += 1
-                if bool(done.any()):
-                    value = self.ep_len if self.metric == "steps" else self.ep_ret
-                    # episodes ending together in one run take consecutive slots in env order
-                    slot = self.ep_count[:, None] + done.cumsum(1) - 1
-                    keep = done & (slot < E) & active[:, None]
-                    r, m = keep.nonzero(as_tuple=True)
-                    self.curves[r, slot[r, m]] = value[r, m].double()
-                    new = keep.sum(1)
-                    self.ep_count += new
-                    bar.update(int(new.sum()))
-                    next_obs = next_obs.clone()
-                    next_obs[done] = self._starts(done)
-                    self.ep_len[done] = 0
-                    self.ep_ret[done] = 0.0
-                    active = self.ep_count < E
-                self.obs = next_obs
+            while remaining and (until_step is None or self.step_count < until_step):
+                self._step()
+                if self.step_count % check_every == 0:
+                    remaining = bool((self.ep_count < self.episodes).any())
+                    bar.update(int(self.ep_count.sum()) - bar.n)
                 if checkpoint is not None and self.step_count % checkpoint_every == 0:
                     self.save(checkpoint)
         finally:
             bar.close()
         if checkpoint is not None:
             self.save(checkpoint)
-        return RunResult(self.curves.clone(), self.step_count, not bool(active.any()))
+        return RunResult(self.curves.clone(), self.step_count, not bool((self.ep_count < self.episodes).any()))
