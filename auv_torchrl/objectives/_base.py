@@ -12,7 +12,11 @@ from auv_torchrl.objectives.traces import next_key, read
 class EpisodicLoss(LossModule):
     """Base of the online learners: the actor stays an ordinary submodule (its parameters are the
     learner's, ensemble-batched), and ``episode_ended`` (a buffer ``[*batch_shape]``) remembers whether
-    the previous transition ended an episode, so traces restart at the next one."""
+    the previous transition ended an episode, so traces restart at the next one. Subclasses name the
+    ``tensor_keys`` they read at the root and under ``"next"`` (``_root_keys``, ``_next_keys``)."""
+
+    _root_keys: tuple = ()
+    _next_keys: tuple = ()
 
     @property
     def functional(self) -> bool:
@@ -20,6 +24,13 @@ class EpisodicLoss(LossModule):
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
+
+    @property
+    def in_keys(self) -> list:
+        """The keys ``forward`` reads: the actor's inputs, then this loss's root and ``"next"`` keys."""
+        root = [getattr(self.tensor_keys, k) for k in self._root_keys]
+        nxt = [next_key(getattr(self.tensor_keys, k)) for k in self._next_keys]
+        return list(dict.fromkeys([*getattr(self.actor_network, "in_keys", []), *root, *nxt]))
 
     def _init_episodes(self, batch_shape: torch.Size) -> None:
         self.batch_shape = torch.Size(batch_shape)

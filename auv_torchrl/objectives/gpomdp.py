@@ -55,6 +55,8 @@ class GPOMDPLoss(EpisodicLoss):
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_objective"]
+    _root_keys = ("action", "is_init")
+    _next_keys = ("reward", "done")
 
     def __init__(self, actor: nn.Module, lmbda: float, reduction: str = "sum", reset_on_episode_start: bool = True):
         self._functional = False

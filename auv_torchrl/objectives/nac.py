@@ -144,6 +144,8 @@ class NACLoss(EpisodicLoss):
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_actor", "w", "v", "angle", "stepped"]
+    _root_keys = ("observation", "action", "is_init")
+    _next_keys = ("observation", "reward", "done", "terminated")
 
     def __init__(self, actor: nn.Module, critic_features: nn.Module, lmbda: float = 0.8, gamma: float = 0.95,
                  beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10):

@@ -116,6 +116,7 @@ def test_input_unchanged_gradient_reaches_only_the_actor_and_bad_input_raises():
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
     assert all(not b.requires_grad for b in loss.buffers())
     assert GPOMDPLoss(actor, 0.9, reduction="none")(td)["loss_objective"].shape == (2, 6)
+    torch.testing.assert_close(loss(td.select(*loss.in_keys, strict=False))["loss_objective"], out["loss_objective"])
     loss.set_keys(reward="cost")
     with pytest.raises(ValueError, match="cost"):
         loss(td)

@@ -192,6 +192,7 @@ def test_input_unchanged_gradient_reaches_only_the_actor_and_bad_input_raises():
     out["loss_actor"].backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
     assert all(not b.requires_grad for b in loss.buffers())
+    NACLoss(actor, QuadraticFeatures(4))(td.select(*loss.in_keys, strict=False))    # in_keys cover every read
     with pytest.raises(ValueError, match="tensordict: expected batch"):
         loss(td.reshape(-1))
     bad = td.clone()
