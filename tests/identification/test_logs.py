@@ -1,0 +1,46 @@
+"""CSV log format: round trip and clear errors on bad logs."""
+
+import numpy as np
+import pytest
+
+from auv_torchrl.identification import COLUMNS, read_trial_csv, synthesize_trials, write_trial_csv
+
+
+@pytest.fixture(scope="module")
+def trial():
+    return synthesize_trials("yaw", 1, seed=3, duration_s=20.0)[0]
+
+
+def test_round_trip(tmp_path, trial):
+    write_trial_csv(tmp_path / "a.csv", trial)
+    back = read_trial_csv(tmp_path / "a.csv")
+    assert (back.name, back.dof) == (trial.name, trial.dof)
+    np.testing.assert_allclose(back.pose, trial.pose, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(back.tau, trial.tau, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(back.setpoint, trial.setpoint, rtol=1e-8, atol=1e-8)
+
+
+def _write(path, header, rows):
+    path.write_text(",".join(header) + "\n" + "\n".join(",".join(r) for r in rows) + "\n")
+
+
+def test_missing_column_nan_and_text_are_named(tmp_path):
+    rows = [[str(0.1 * i)] + ["0"] * 12 for i in range(30)]
+    _write(tmp_path / "m.csv", [c for c in COLUMNS if c != "tau_y_N"], [r[:-1] for r in rows])
+    with pytest.raises(ValueError, match="trial 'm': column 'tau_y_N' missing"):
+        read_trial_csv(tmp_path / "m.csv", dof="sway")
+    bad = [list(r) for r in rows]
+    bad[4][2] = "nan"
+    _write(tmp_path / "n.csv", COLUMNS, bad)
+    with pytest.raises(ValueError, match=r"trial 'n': column 'y_m' has NaN \(first at row 5\)"):
+        read_trial_csv(tmp_path / "n.csv", dof="sway")
+    bad[4][2] = "oops"
+    _write(tmp_path / "o.csv", COLUMNS, bad)
+    with pytest.raises(ValueError, match="column 'y_m' row 5: not a number"):
+        read_trial_csv(tmp_path / "o.csv", dof="sway")
+    _write(tmp_path / "d.csv", COLUMNS, rows)
+    with pytest.raises(ValueError, match="no dof"):
+        read_trial_csv(tmp_path / "d.csv")
+    _write(tmp_path / "s.csv", COLUMNS, rows[:5])
+    with pytest.raises(ValueError, match="too short"):
+        read_trial_csv(tmp_path / "s.csv", dof="sway")

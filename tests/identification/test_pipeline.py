@@ -1,0 +1,52 @@
+"""End to end on noisy synthetic trials: both methods recover the ground truth and agree."""
+
+import pytest
+import torch
+
+from auv_torchrl.auv import VehicleParams
+from auv_torchrl.identification import gradient_fit, identify, synthesize_trials
+
+F64 = torch.float64
+# stated tolerances: relative for damping and added mass, absolute for tau_p [N, N m]
+REL_TOL = 0.15
+TAU_P_TOL = {"surge": 0.15, "yaw": 0.02}
+
+
+@pytest.fixture(scope="module")
+def identified():
+    truth = VehicleParams.ictineu(dtype=F64)
+    trials = [t for dof in ("surge", "yaw") for t in
+              synthesize_trials(dof, 5, seed=11, duration_s=60.0, umbilical_trials=(4,))]
+    return truth, identify(trials, truth)
+
+
+def _check(estimate, truth, dof):
+    i = ("surge", "sway", "heave", "roll", "pitch", "yaw").index(dof)
+    for key in ("linear_damping", "added_mass"):
+        assert estimate[key] == pytest.approx(getattr(truth, key)[i].item(), rel=REL_TOL), (dof, key)
+    assert estimate["tau_p"] == pytest.approx(truth.tau_p[i].item(), abs=TAU_P_TOL[dof]), dof
+
+
+def test_integral_ls_recovers_truth_and_rejects_the_umbilical_trials(identified):
+    truth, res = identified
+    for dof in ("surge", "yaw"):
+        _check(res.per_dof[dof].mean, truth, dof)
+    # the 3 N pull lasts a third of the 600 samples: validation cuts it or the trial goes
+    for r in res.reports:
+        if r.name.endswith("_04"):
+            assert not r.kept or sum(b - a for a, b in r.segments) <= 600 - 200, r.name
+        else:
+            assert r.kept, (r.name, r.reason)
+
+
+def test_gradient_fit_from_the_ls_start_agrees(identified):
+    truth, res = identified
+    start = res.params(truth)
+    fit = gradient_fit(res.filtered, res.segments, start, pooled=True, iterations=25)
+    assert fit.loss_history[-1] <= fit.loss_history[0]
+    for dof in ("surge", "yaw"):
+        est = fit.estimates["pooled"][dof]
+        _check(est, truth, dof)
+        ls = res.per_dof[dof].mean
+        for key in ("linear_damping", "added_mass"):
+            assert est[key] == pytest.approx(ls[key], rel=REL_TOL)
