@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from auv_torchrl.random import BatchedStreams
@@ -40,8 +42,19 @@ def init_uniform_(param: torch.Tensor, bound: float, batch_shape: torch.Size,
         if streams.batch_shape != batch_shape:
             raise ValueError(f"streams: batch shape {tuple(streams.batch_shape)} differs from the module's "
                              f"{tuple(batch_shape)}")
-        u = streams.uniform(*param.shape[len(batch_shape):])
+        u = uniform_draws(streams, math.prod(param.shape[len(batch_shape):])).reshape(param.shape)
         param.copy_((2 * u - 1).to(param) * bound)
+
+
+def uniform_draws(streams: BatchedStreams, n: int) -> torch.Tensor:
+    """``n`` U(0, 1) draws per element, ``[*streams.batch_shape, n]``, read in block-sized pieces so ``n``
+    may exceed the streams' block (each element's stream is read in order either way)."""
+    pieces, left = [], int(n)
+    while left > 0:
+        k = min(left, streams.block)
+        pieces.append(streams.uniform(k))
+        left -= k
+    return torch.cat(pieces, -1) if pieces else streams.uniform(0)
 
 
 def check_streams(streams: BatchedStreams, shape: torch.Size) -> None:

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from auv_torchrl.modules._batched import uniform_draws
 from auv_torchrl.random import BatchedStreams
 
 
@@ -68,7 +69,7 @@ class QLearning(nn.Module):
             raise ValueError(f"streams: batch shape {tuple(streams.batch_shape)} differs from batch_shape "
                              f"{tuple(self.batch_shape)}")
         cells = math.prod(self.grid_shape) * self.n_actions
-        self.table.copy_(streams.uniform(cells).reshape(self.table.shape))
+        self.table.copy_(uniform_draws(streams, cells).reshape(self.table.shape))
 
     def _flat_table(self) -> torch.Tensor:
         return self.table.view(*self.batch_shape, -1, self.n_actions)

@@ -73,3 +73,10 @@ def test_discretisation_clamps_and_update_is_algorithm_2():
         ql.update(obs, a, torch.full((2, 2), float("nan")), nxt, term)
     with pytest.raises(ValueError, match="epsilon"):
         QLearning(epsilon=2.0)
+
+
+def test_random_initial_table_from_streams_does_not_depend_on_the_block_size():
+    small = QLearning(grid_shape=(30, 20), batch_shape=(2,), streams=BatchedStreams((2,), 3, block=256))
+    big = QLearning(grid_shape=(30, 20), batch_shape=(2,), streams=BatchedStreams((2,), 3, block=30 * 20 * 3))
+    torch.testing.assert_close(small.table, big.table)
+    assert not torch.equal(small.table[0], small.table[1])
