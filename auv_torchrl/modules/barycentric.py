@@ -67,7 +67,7 @@ class BarycentricInterpolator(nn.Module):
         check_input(x, self.in_features, self.batch_shape)
         idx, frac = [], []
         for d, g in enumerate(self.nodes()):
-            xd = x[..., d].clamp(g[0], g[-1])
+            xd = x[..., d].to(g.dtype).clamp(g[0], g[-1])
             i = (torch.searchsorted(g, xd.contiguous(), right=True) - 1).clamp_(0, g.numel() - 2)
             frac.append((xd - g[i]) / (g[i + 1] - g[i]))
             idx.append(i)
@@ -92,7 +92,7 @@ class BarycentricInterpolator(nn.Module):
         dense ``[*S, n_1, ..., n_N, out]``."""
         flat, weight = self.coordinates(x)
         S = flat.shape[:-1]
-        grads = torch.zeros(*S, math.prod(self.grid_shape), self.out_features, dtype=delta.dtype)
+        grads = torch.zeros(*S, math.prod(self.grid_shape), self.out_features, dtype=delta.dtype, device=delta.device)
         index = flat.unsqueeze(-1).expand(*S, flat.shape[-1], self.out_features)
         grads.scatter_add_(-2, index, weight.unsqueeze(-1) * delta.unsqueeze(-2))
         return {"values": grads.reshape(*S, *self.grid_shape, self.out_features)}

@@ -76,7 +76,7 @@ class LSTDQ(nn.Module):
         A, b = self.A.double(), self.b.double()
         D = A.shape[-1]
         rho = self.ridge * A.square().sum((-2, -1)) / D + torch.finfo(torch.float64).tiny
-        normal = A.mT @ A + torch.eye(D, dtype=A.dtype) * rho[..., None, None]
+        normal = A.mT @ A + torch.eye(D, dtype=A.dtype, device=A.device) * rho[..., None, None]
         L, _ = torch.linalg.cholesky_ex(normal)
         tau = torch.cholesky_solve((A.mT @ b.unsqueeze(-1)), L).squeeze(-1).to(self.z.dtype)
         return tau[..., :self.n_critic], tau[..., self.n_critic:]

@@ -103,7 +103,7 @@ class QLearning(nn.Module):
         """Epsilon-greedy actions (Algorithm 2 c); ``streams`` has the observations' batch shape ``obs.shape[:-1]``."""
         greedy = self.greedy(obs)
         if streams is None:
-            u = torch.rand(*greedy.shape, 2, dtype=torch.float64)
+            u = torch.rand(*greedy.shape, 2, dtype=torch.float64, device=greedy.device)
         elif streams.batch_shape != greedy.shape:
             raise ValueError(f"streams: batch shape {tuple(streams.batch_shape)} differs from the observations' "
                              f"batch {tuple(greedy.shape)}")
@@ -131,7 +131,7 @@ class QLearning(nn.Module):
         td_error = reward.to(q) + self.gamma * bootstrap - q
         nb = len(self.batch_shape)
         M = self._flat_table().shape[-2]
-        run = torch.arange(math.prod(self.batch_shape)).reshape(*self.batch_shape, *([1] * (cell.dim() - nb)))
+        run = torch.arange(math.prod(self.batch_shape), device=cell.device).reshape(*self.batch_shape, *([1] * (cell.dim() - nb)))
         flat = (run * M + cell) * self.n_actions + action
         self.table.view(-1).index_add_(0, flat.reshape(-1), (self.alpha * td_error).reshape(-1))
         return td_error
