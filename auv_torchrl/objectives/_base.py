@@ -36,14 +36,10 @@ class EpisodicLoss(LossModule):
         self.batch_shape = torch.Size(batch_shape)
         self.register_buffer("episode_ended", torch.zeros(self.batch_shape, dtype=torch.bool))
 
-    def _episode_start(self, td: TensorDictBase) -> torch.Tensor:
-        """[*R] bool: this transition starts an episode (previous one done, or ``is_init`` set)."""
+    def _episode_flags(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """([*R] this transition starts an episode: previous one done or ``is_init`` set, [*R] it ends one).
+        Reads only; the caller stores ``done`` in ``episode_ended`` once the step has gone through."""
         start = self.episode_ended.clone()
         if self.tensor_keys.is_init in td.keys(include_nested=True):
             start |= read(td, self.tensor_keys.is_init, self.batch_shape).bool()
-        return start
-
-    def _record_episode_end(self, td: TensorDictBase) -> torch.Tensor:
-        done = read(td, next_key(self.tensor_keys.done), self.batch_shape).bool()
-        self.episode_ended.copy_(done)
-        return done
+        return start, read(td, next_key(self.tensor_keys.done), self.batch_shape).bool()

@@ -113,10 +113,10 @@ class GPOMDPLoss(EpisodicLoss):
         params, _ = actor_parameters(self.actor_network)
         lp = log_prob(self.actor_network, tensordict, self.tensor_keys.action)
         grads = score_tensors(lp, params)
-        start = self._episode_start(tensordict)
+        start, done = self._episode_flags(tensordict)
         reward = read(tensordict, next_key(self.tensor_keys.reward), self.batch_shape)
         updates = self.step_traces(grads, start, reward)
-        self._record_episode_end(tensordict)
+        self.episode_ended.copy_(done)
         return TensorDict({"loss_objective": -linear_surrogate(updates, params)}, batch_size=[])
 
     @torch.no_grad()

@@ -172,11 +172,12 @@ class NACLoss(EpisodicLoss):
         score = per_run_scores(log_prob(self.actor_network, td, keys.action), params, R)
         phi = self.critic_features(read(td, keys.observation))
         phi_next = self.critic_features(read(td, next_key(keys.observation)))
-        start = self._episode_start(td)
-        done = self._record_episode_end(td)
+        start, done = self._episode_flags(td)
         terminal = (read(td, next_key(keys.terminated), R).bool()
                     if next_key(keys.terminated) in td.keys(include_nested=True) else done)
-        return self.lstdq.step(phi, phi_next, score.detach(), read(td, next_key(keys.reward), R), terminal, start)
+        out = self.lstdq.step(phi, phi_next, score.detach(), read(td, next_key(keys.reward), R), terminal, start)
+        self.episode_ended.copy_(done)
+        return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         R, nR = self.batch_shape, len(self.batch_shape)
@@ -185,6 +186,10 @@ class NACLoss(EpisodicLoss):
                              f"got {list(tensordict.batch_size)}")
         params, _ = actor_parameters(self.actor_network)
         timed = tensordict.batch_dims == nR + 1
+        if timed:   # validate the whole sequence before the statistics change
+            for key in (self.tensor_keys.observation, next_key(self.tensor_keys.observation),
+                        next_key(self.tensor_keys.reward)):
+                read(tensordict, key)
         steps = tensordict.unbind(nR) if timed else (tensordict,)
         outs = [self._transition(td, params) for td in steps]
         stepped = torch.stack([o["stepped"] for o in outs], -1)

@@ -196,9 +196,12 @@ def test_input_unchanged_gradient_reaches_only_the_actor_and_bad_input_raises():
     with pytest.raises(ValueError, match="tensordict: expected batch"):
         loss(td.reshape(-1))
     bad = td.clone()
-    bad["next", "reward"][0, 0] = float("nan")
+    bad["next", "reward"][0, 5] = float("nan")
+    before_stats = {k: v.clone() for k, v in loss.state_dict().items()}
     with pytest.raises(ValueError, match="reward: contains NaN"):
         loss(bad)
+    for k, v in loss.state_dict().items():       # a bad sequence is rejected before any statistic changes
+        assert torch.equal(v, before_stats[k]), k
     with pytest.raises(ValueError, match="critic_features"):
         NACLoss(actor, torch.nn.Identity())
     with pytest.raises(ValueError, match="beta"):
