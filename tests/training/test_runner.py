@@ -12,14 +12,14 @@ class Walk:
     """x' = x + 0.1 a, a in {-1, +1}; ends when |x| >= 1; reward -1 per step."""
 
     max_steps = 30
-    n_start = 1
+    obs_dim = 1
 
-    def start(self, u):
-        return (u - 0.5)  # [k, 1] uniform in (-0.5, 0.5)
+    def start_states(self, u):
+        return u - 0.5  # [k, 1] uniform in (-0.5, 0.5)
 
-    def step(self, x, a):
+    def transition(self, x, a):
         nx = x + 0.1 * a[..., None]
-        return nx, -torch.ones(x.shape[:-1]), nx[..., 0].abs() >= 1.0
+        return nx, -torch.ones_like(x), nx.abs() >= 1.0
 
 
 class Logistic:

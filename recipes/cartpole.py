@@ -1,0 +1,131 @@
+"""Thesis 6.3: policy gradient (GPOMDP) versus actor-critic (NAC) on the linearised cart-pole.
+
+    python recipes/cartpole.py --out results/cartpole          # full preset: 100 runs, both algorithms
+    python recipes/cartpole.py --quick --out /tmp/cp           # under a minute
+
+Both learn the linear Gaussian policy N(a | K x, 0.1) (6.3.2) online, one update per transition;
+NAC's critic is the 11 quadratic features (6.3.3). Metric: return per episode (higher is better).
+Figures like 40 (GPOMDP), 41 (NAC) and 42 (both), with the discrete-LQR optimum of the same env
+and start law (``auv_torchrl.envs.references``).
+
+Initial K (the thesis: "randomly initialized", law not given): each component drawn per run
+U(-k0, k0) with k0 = 1 (``--k0``), a near-zero gain under which the pole falls within ~40 steps,
+far from the LQR gain K* ~ [9.5, 15.5, -96.2, -25.6]: the learner has to find a stabilising K.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from auv_torchrl.envs import references
+from auv_torchrl.envs.cartpole import CartPoleEnv
+from auv_torchrl.modules import LinearGaussian, QuadraticFeatures
+from auv_torchrl.training.cli import parse_args
+from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC
+from auv_torchrl.training.plots import plot_learning_curves
+from auv_torchrl.training.report import AlgoResult, write_results
+from auv_torchrl.training.runner import BatchedRunner, init_streams
+from auv_torchrl.training.tasks import RowwiseCartPole
+
+
+@dataclass
+class Args:
+    """Cart-pole (6.3): GPOMDP vs NAC with the linear Gaussian policy."""
+
+    runs: int = 100
+    """independent runs per algorithm (the thesis's 100), one batch"""
+    episodes: int = 2000
+    """episodes per run (the thesis converges after ~1e3 GPOMDP, ~8e2 NAC)"""
+    seed: int = 0
+    """experiment seed: run r's streams come from (seed, r)"""
+    out: str = "results/cartpole"
+    """output folder: summary.json, curves.npz, report.md, PNG figures, checkpoints/"""
+    quick: bool = False
+    """tiny preset that ends in under a minute"""
+    resume: bool = False
+    """continue from the checkpoints in OUT/checkpoints (bit-identical to an uninterrupted run)"""
+    sigma2: float = 0.1
+    """policy variance (6.3.2)"""
+    k0: float = 1.0
+    """initial K: each component U(-k0, k0) per run"""
+    gpomdp_lmbda: float = 0.9
+    """GPOMDP eligibility decay (6.3.2)"""
+    gpomdp_alpha: float = 0.01
+    """GPOMDP learning rate (6.3.2)"""
+    nac_lmbda: float = 0.8
+    """NAC critic eligibility decay (6.3.3)"""
+    nac_alpha: float = 0.01
+    """NAC actor learning rate (6.3.3)"""
+    nac_gamma: float = 0.95
+    """NAC discount (6.3.3)"""
+    nac_beta: float = 0.9
+    """NAC forgetting factor of z, A, b (6.3.3)"""
+    nac_epsilon: float = math.pi / 180
+    """NAC angle threshold between consecutive w, radians (6.3.3)"""
+    reference_starts: int = 100_000
+    """Monte-Carlo starts for the LQR reference return"""
+    compile: bool = False
+    """torch.compile the GPOMDP transition (NAC's solve does not compile)"""
+    checkpoint_every: int = 50_000
+    """batched steps between checkpoints"""
+    progress: bool = True
+    """tqdm progress bars"""
+
+
+QUICK = dict(runs=4, episodes=60, reference_starts=4000, compile=False)
+THESIS = {"gpomdp": (-3.0, 1e3), "nac": (-1.0, 8e2)}  # SPEC 6: final return, episodes to reach it
+
+
+def main(args: Args) -> dict:
+    if args.quick:
+        args = replace(args, **QUICK)
+    out = Path(args.out)
+    env = CartPoleEnv(max_steps=200)
+    lqr = references.cartpole_lqr_return(args.reference_starts, args.seed).mean
+    refs = {"LQR optimum": lqr}
+
+    def policy():  # the same initial K per run for both algorithms
+        return LinearGaussian(4, 1, sigma2=args.sigma2, batch_shape=(args.runs,), init_bound=args.k0,
+                              streams=init_streams(args.runs, args.seed))
+
+    learners = {
+        "gpomdp": OnlineGPOMDP(policy(), args.gpomdp_lmbda, args.gpomdp_alpha),
+        "nac": OnlineNAC(policy(), QuadraticFeatures(4), lmbda=args.nac_lmbda, alpha=args.nac_alpha,
+                         gamma=args.nac_gamma, beta=args.nac_beta, epsilon=args.nac_epsilon),
+    }
+    results, walls = {}, {}
+    for name, learner in learners.items():
+        runner = BatchedRunner(RowwiseCartPole(env), learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
+                               metric="return", compile=args.compile and name == "gpomdp")
+        t0 = time.perf_counter()
+        res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
+                         resume=args.resume, progress=name if args.progress else False)
+        walls[name] = (time.perf_counter() - t0, res.steps)
+        results[name] = AlgoResult(res.curves.numpy(), "return per episode", False, *THESIS[name])
+
+    sums = {k: r.summary for k, r in results.items()}
+    figs = [plot_learning_curves(out / "fig40_gpomdp.png", {"gpomdp": sums["gpomdp"]}, references=refs,
+                                 ylabel="return per episode", title="GPOMDP, cart-pole (cf. fig. 40)"),
+            plot_learning_curves(out / "fig41_nac.png", {"nac": sums["nac"]}, references=refs,
+                                 ylabel="return per episode", title="NAC, cart-pole (cf. fig. 41)"),
+            plot_learning_curves(out / "fig42_compare.png", sums, references=refs,
+                                 ylabel="return per episode", title="NAC vs GPOMDP, cart-pole (cf. fig. 42)")]
+    what = (f"Ran: {args.runs} runs x {args.episodes} episodes per algorithm, one batch each, seed {args.seed}; "
+            f"linear Gaussian N(a | Kx, {args.sigma2}) with K_i ~ U(-{args.k0}, {args.k0}) per run (the same initial "
+            f"K for both algorithms); GPOMDP online (lambda {args.gpomdp_lmbda}, "
+            f"alpha {args.gpomdp_alpha}) in {walls['gpomdp'][0]:.0f} s ({walls['gpomdp'][1]} batched steps); NAC with "
+            f"LSTD-Q(lambda) (lambda {args.nac_lmbda}, alpha {args.nac_alpha}, gamma {args.nac_gamma}, beta "
+            f"{args.nac_beta}, epsilon {args.nac_epsilon:.5f} rad, 11 quadratic critic features) in "
+            f"{walls['nac'][0]:.0f} s ({walls['nac'][1]} batched steps). Env: eq. 6.4, Q = diag(1.25, 1, 12, 0.25), "
+            f"R = 0.01, actions clipped to [-1, 1], starts U(-0.05, 0.05)^4, 200-step cap (SPEC 2.2). Wall times "
+            f"include a resumed run's remainder only.")
+    return write_results(out, recipe="cartpole", seed=args.seed, results=results, references=refs,
+                         title="Cart-pole (thesis 6.3): GPOMDP vs NAC", what_was_run=what,
+                         optimum=("LQR optimum", lqr), figures=[str(f) for f in figs])
+
+
+if __name__ == "__main__":
+    main(parse_args(Args))

@@ -1,0 +1,144 @@
+"""Thesis 6.1: value function (tabular Q-learning) versus policy gradient (GPOMDP) on mountain car.
+
+    python recipes/mountain_car.py --out results/mountain_car            # full presets (~30 + ~15 min)
+    python recipes/mountain_car.py --quick --out /tmp/mc                 # under a minute
+
+Metric: steps to the goal per episode (200 when the cap is hit; lower is better). Figures like
+28 (QL), 30 (GPOMDP) and both on one log-episode axis, with the random, forward and near-optimal
+(value-iteration) levels of ``auv_torchrl.envs.references``.
+
+QL needs ~1e7 episodes in the thesis, out of reach for 100 runs here: its full preset runs fewer
+runs, each with many envs feeding its one table (episodes are counted per run in the order they
+end), for 1e6 episodes per run. ``report.md`` states exactly what ran.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from auv_torchrl.envs import references
+from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
+from auv_torchrl.modules import ANN, SoftmaxHead
+from auv_torchrl.training.cli import parse_args
+from auv_torchrl.training.learners import OnlineGPOMDP, OnlineQLearning
+from auv_torchrl.training.plots import plot_learning_curves
+from auv_torchrl.training.report import AlgoResult, write_results
+from auv_torchrl.training.runner import BatchedRunner, init_streams
+from auv_torchrl.value import QLearning
+
+
+@dataclass
+class Args:
+    """Mountain car (6.1): tabular QL vs GPOMDP with the 2-10-3 softmax ANN."""
+
+    runs: int = 100
+    """independent GPOMDP runs (the thesis's 100), one batch"""
+    episodes: int = 100_000
+    """GPOMDP episodes per run (the thesis converges after ~6e4)"""
+    seed: int = 0
+    """experiment seed: run r's streams come from (seed, r)"""
+    out: str = "results/mountain_car"
+    """output folder: summary.json, curves.npz, report.md, PNG figures, checkpoints/"""
+    quick: bool = False
+    """tiny preset (a few runs, a few hundred episodes) that ends in under a minute"""
+    resume: bool = False
+    """continue from the checkpoints in OUT/checkpoints (bit-identical to an uninterrupted run)"""
+    lmbda: float = 0.98
+    """GPOMDP eligibility decay (6.1.3)"""
+    alpha: float = 0.1
+    """GPOMDP learning rate (6.1.3)"""
+    hidden: int = 10
+    """ANN hidden tanh units (2-10-3, 50 weights, no biases; fig. 29)"""
+    ql_runs: int = 10
+    """independent QL runs (fewer than the thesis's 100 to fit ~15 minutes)"""
+    ql_envs: int = 1000
+    """envs feeding each QL run's table"""
+    ql_episodes: int = 1_000_000
+    """QL episodes per run, summed over its envs (the thesis needs ~1e7)"""
+    ql_epsilon: float = 0.3
+    """QL exploration rate (6.1.2)"""
+    ql_gamma: float = 0.95
+    """QL discount (6.1.2)"""
+    ql_alpha: float = 0.5
+    """QL learning rate (6.1.2)"""
+    reference_starts: int = 100_000
+    """Monte-Carlo starts per reference level"""
+    vi_grid: int = 301
+    """value-iteration grid (nodes per axis) of the near-optimal reference"""
+    compile: bool = True
+    """torch.compile the batched transition (faster at full scale; off in --quick)"""
+    checkpoint_every: int = 100_000
+    """batched steps between checkpoints"""
+    progress: bool = True
+    """tqdm progress bars"""
+
+
+QUICK = dict(runs=4, episodes=100, ql_runs=2, ql_envs=20, ql_episodes=1000, reference_starts=4000, vi_grid=101, compile=False)
+THESIS = {"gpomdp": (53.0, 6e4), "qlearning": (50.0, 1e7)}  # SPEC 6: final steps, episodes to reach them
+
+
+def main(args: Args) -> dict:
+    if args.quick:
+        args = replace(args, **QUICK)
+    out = Path(args.out)
+    env = MountainCarEnv(max_steps=200)
+
+    # reference levels (SPEC 2.1), same env and start law
+    vi_grid = args.vi_grid
+    refs = {"random": references.mountain_car_random_steps(args.reference_starts, args.seed).mean,
+            "forward": references.mountain_car_forward_steps(args.reference_starts, args.seed).mean,
+            f"near-optimal (value iteration {vi_grid}x{vi_grid})":
+                references.mountain_car_optimal_steps(args.reference_starts, args.seed, vi_grid).mean}
+
+    # GPOMDP (Algorithm 4, online) with the 2-10-3 softmax ANN, random initial weights per run
+    policy = SoftmaxHead(ANN(2, args.hidden, 3, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)))
+    gp = BatchedRunner(env, OnlineGPOMDP(policy, args.lmbda, args.alpha), runs=args.runs, episodes=args.episodes,
+                       seed=args.seed, metric="steps", compile=args.compile)
+    t0 = time.perf_counter()
+    gp_res = gp.run(checkpoint=out / "checkpoints" / "gpomdp.pt", checkpoint_every=args.checkpoint_every,
+                    resume=args.resume, progress="gpomdp" if args.progress else False)
+    gp_wall = time.perf_counter() - t0
+
+    # tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run
+    ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), 3, args.ql_epsilon, args.ql_gamma, args.ql_alpha,
+                   batch_shape=(args.ql_runs,), streams=init_streams(args.ql_runs, args.seed, block=180 * 150 * 3))
+    qr = BatchedRunner(env, OnlineQLearning(ql), runs=args.ql_runs, envs=args.ql_envs, episodes=args.ql_episodes,
+                       seed=args.seed, metric="steps", block=128, compile=args.compile)
+    t0 = time.perf_counter()
+    ql_res = qr.run(checkpoint=out / "checkpoints" / "qlearning.pt", checkpoint_every=args.checkpoint_every,
+                    resume=args.resume, progress="qlearning" if args.progress else False)
+    ql_wall = time.perf_counter() - t0
+
+    results = {
+        "gpomdp": AlgoResult(gp_res.curves.numpy(), "steps to goal", True, *THESIS["gpomdp"],
+                             notes=f"{args.runs} runs (thesis 100) x {args.episodes} episodes"),
+        "qlearning": AlgoResult(ql_res.curves.numpy(), "steps to goal", True, *THESIS["qlearning"],
+                                notes=f"{args.ql_runs} runs (thesis 100), {args.ql_episodes:g} episodes per run "
+                                      f"(thesis ~1e7), {args.ql_envs} envs per run feeding one table"),
+    }
+    sums = {k: r.summary for k, r in results.items()}
+    figs = [plot_learning_curves(out / "fig28_qlearning.png", {"qlearning": sums["qlearning"]}, references=refs,
+                                 ylabel="steps to goal", title="QL, mountain car (cf. fig. 28)", logx=True),
+            plot_learning_curves(out / "fig30_gpomdp.png", {"gpomdp": sums["gpomdp"]}, references=refs,
+                                 ylabel="steps to goal", title="GPOMDP, mountain car (cf. fig. 30)"),
+            plot_learning_curves(out / "compare_qlearning_gpomdp.png", sums, references=refs,
+                                 ylabel="steps to goal", title="QL vs GPOMDP, mountain car (6.1.4)", logx=True)]
+    what = (f"Ran: GPOMDP (online Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}, 2-{args.hidden}-3 tanh ANN "
+            f"without biases, softmax eq. 6.3) for {args.runs} runs x {args.episodes} episodes in {gp_wall:.0f} s "
+            f"({gp_res.steps} batched steps); QL (Algorithm 2, 180 x 150 grid, epsilon {args.ql_epsilon}, gamma "
+            f"{args.ql_gamma}, alpha {args.ql_alpha}, U(0,1) initial table) for {args.ql_runs} runs x "
+            f"{args.ql_episodes} episodes, {args.ql_envs} envs per run adding their updates to the run's table, in "
+            f"{ql_wall:.0f} s ({ql_res.steps} batched steps). With several envs per run, episodes are numbered in the "
+            f"order they end, so the first ~{args.ql_envs} slots favour short episodes. Seed {args.seed}. "
+            f"Starts uniform over the state box, 200-step cap (SPEC 2.1). Wall times include a resumed run's "
+            f"remainder only.")
+    summary = write_results(out, recipe="mountain_car", seed=args.seed, results=results, references=refs,
+                            title="Mountain car (thesis 6.1): QL vs GPOMDP", what_was_run=what,
+                            optimum=("near-optimal", list(refs.values())[-1]), figures=[str(f) for f in figs])
+    return summary
+
+
+if __name__ == "__main__":
+    main(parse_args(Args))

@@ -1,0 +1,51 @@
+"""Smoke test of recipes/cartpole.py with a tiny budget: every output file, the summary schema."""
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "cartpole.py"
+KEYS = {"recipe", "runs", "episodes", "seed", "results", "references", "thesis"}
+ALGO_KEYS = {"metric", "final_mean", "final_ci95", "episodes_to_converge", "curve_mean"}
+
+
+def _recipe():
+    sys.path.insert(0, str(RECIPE.parent))  # recipes/ is a folder of scripts, not a package
+    return importlib.import_module("cartpole")
+
+
+def test_tiny_run_writes_every_output(tmp_path):
+    cp = _recipe()
+    args = cp.parse_args(cp.Args, ["--runs", "3", "--episodes", "5", "--seed", "2", "--out", str(tmp_path),
+                                   "--reference-starts", "500", "--no-progress"])
+    summary = cp.main(args)
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"summary.json", "curves.npz", "report.md", "fig40_gpomdp.png", "fig41_nac.png", "fig42_compare.png",
+            "checkpoints"} <= names
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    assert set(summary) == KEYS and summary["runs"] == 3 and summary["episodes"] == 5 and summary["seed"] == 2
+    curves = np.load(tmp_path / "curves.npz")
+    for algo in ("gpomdp", "nac"):
+        got = summary["results"][algo]
+        assert set(got) == ALGO_KEYS and got["metric"] == "return per episode"
+        c = curves[algo]
+        assert c.shape == (3, 5) and np.all(c < 0)  # every reward is a negative quadratic cost
+        assert got["final_mean"] == pytest.approx(c[:, -1].mean())  # last 10% of 5 episodes: the last one
+    # the LQR optimum of the same env beats the mean return of any learner's first episode
+    lqr = summary["references"]["LQR optimum"]
+    assert lqr > max(curves[a][:, 0].mean() for a in ("gpomdp", "nac"))
+    assert summary["thesis"] == {"gpomdp": {"final_mean": -3.0, "episodes_to_converge": 1e3},
+                                 "nac": {"final_mean": -1.0, "episodes_to_converge": 8e2}}
+    md = (tmp_path / "report.md").read_text()
+    assert "| gpomdp |" in md and "| nac |" in md and "LQR optimum" in md
+
+
+def test_cli_help_lists_field_docstrings(capsys):
+    cp = _recipe()
+    with pytest.raises(SystemExit):
+        cp.parse_args(cp.Args, ["--help"])
+    assert "NAC forgetting factor of z, A, b" in capsys.readouterr().out

@@ -1,0 +1,51 @@
+"""Smoke test of recipes/mountain_car.py with a tiny budget: every output file, the summary schema."""
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "mountain_car.py"
+KEYS = {"recipe", "runs", "episodes", "seed", "results", "references", "thesis"}
+ALGO_KEYS = {"metric", "final_mean", "final_ci95", "episodes_to_converge", "curve_mean"}
+
+
+def _recipe():
+    sys.path.insert(0, str(RECIPE.parent))  # recipes/ is a folder of scripts, not a package
+    return importlib.import_module("mountain_car")
+
+
+def test_tiny_run_writes_every_output(tmp_path):
+    mc = _recipe()
+    args = mc.Args(runs=2, episodes=6, ql_runs=1, ql_envs=3, ql_episodes=9, reference_starts=200, vi_grid=41,
+                   seed=1, out=str(tmp_path), compile=False, progress=False)
+    summary = mc.main(args)
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"summary.json", "curves.npz", "report.md", "fig28_qlearning.png", "fig30_gpomdp.png",
+            "compare_qlearning_gpomdp.png", "checkpoints"} <= names
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk == summary and set(summary) == KEYS
+    assert summary["runs"] == {"gpomdp": 2, "qlearning": 1} and summary["episodes"] == {"gpomdp": 6, "qlearning": 9}
+    curves = np.load(tmp_path / "curves.npz")
+    for algo, (runs, eps) in {"gpomdp": (2, 6), "qlearning": (1, 9)}.items():
+        assert set(summary["results"][algo]) == ALGO_KEYS
+        c = curves[algo]
+        assert c.shape == (runs, eps) and np.all((c >= 1) & (c <= 200))
+        assert summary["results"][algo]["curve_mean"] == c.mean(0).tolist()
+    refs = summary["references"]
+    # the forward policy beats the random one, the value-iteration policy beats both (SPEC 2.1)
+    assert refs["random"] > refs["forward"] > list(refs.values())[-1]
+    assert summary["thesis"]["gpomdp"]["final_mean"] == 53.0
+    for algo in ("gpomdp", "qlearning"):
+        assert f"| {algo} |" in (tmp_path / "report.md").read_text()
+
+
+def test_resume_of_a_finished_run_reproduces_it(tmp_path):
+    mc = _recipe()
+    args = mc.Args(runs=2, episodes=4, ql_runs=1, ql_envs=2, ql_episodes=4, reference_starts=200, vi_grid=41,
+                   out=str(tmp_path), compile=False, progress=False)
+    first = mc.main(args)
+    again = mc.main(mc.Args(**{**vars(args), "resume": True}))
+    assert again["results"] == first["results"]
