@@ -21,18 +21,20 @@ class LSTDQ(nn.Module):
     Per transition (all ``[*batch_shape, ...]``): phi_hat = [phi(s), d log pi / d theta] (2.50),
     phi_tilde = [phi(s'), 0] (2.49; zero past a terminal state); z <- lmbda z + phi_hat (z = 0 at an
     episode start); A <- A + z (phi_hat - gamma phi_tilde)^T; b <- b + z r (2.51); [v, w] solves
-    A [v, w] = b; the actor may step when angle(w, w_prev) <= epsilon (2.52), and then z, A, b are
-    forgotten by beta (2.53). w_prev is the previous transition's w ("two consecutive natural
-    gradients", 3.5).
+    A [v, w] = b; the actor may step when angle(w_t, w_{t-lag}) <= epsilon (2.52; Algorithm 10 writes
+    w_{t-tau}), and then z, A, b are forgotten by beta (2.53). ``w_prev [*B, lag, n_actor]`` holds
+    the last ``lag`` solutions, oldest first; ``lag = 1`` compares consecutive solutions ("two
+    consecutive natural gradients", 3.5).
 
     The solve is Tikhonov-regularised least squares, min |A tau - b|^2 + rho |tau|^2 with
     rho = ridge * |A|_F^2 / D (+ a float64 tiny), by Cholesky of A^T A + rho I in float64 (positive
     definite, condition number below ~D / ridge): finite for any finite A, singular ones included
-    (tau = 0 when A = 0), and A^-1 b to within ~ridge when A is well conditioned. z, A, b, w_prev are buffers (state_dict).
+    (tau = 0 when A = 0), and A^-1 b to within ~ridge when A is well conditioned. z, A, b, w_prev
+    are buffers (state_dict).
     """
 
     def __init__(self, n_critic: int, n_actor: int, batch_shape=(), lmbda: float = 0.8, gamma: float = 0.95,
-                 beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10,
+                 beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10, lag: int = 1,
                  dtype: torch.dtype = torch.float32):
         super().__init__()
         self.n_critic, self.n_actor = int(n_critic), int(n_actor)
@@ -44,11 +46,13 @@ class LSTDQ(nn.Module):
         self.ridge = float(ridge)
         if not self.ridge > 0:
             raise ValueError(f"ridge: must be positive, got {ridge}")
+        if int(lag) < 1:
+            raise ValueError(f"lag: must be >= 1 transitions, got {lag}")
         D, B = self.n_critic + self.n_actor, self.batch_shape
         self.register_buffer("z", torch.zeros(*B, D, dtype=dtype))
         self.register_buffer("A", torch.zeros(*B, D, D, dtype=dtype))
         self.register_buffer("b", torch.zeros(*B, D, dtype=dtype))
-        self.register_buffer("w_prev", torch.zeros(*B, self.n_actor, dtype=dtype))
+        self.register_buffer("w_prev", torch.zeros(*B, int(lag), self.n_actor, dtype=dtype))
 
     def reset(self) -> None:
         for t in (self.z, self.A, self.b, self.w_prev):
@@ -82,10 +86,11 @@ class LSTDQ(nn.Module):
         return tau[..., :self.n_critic], tau[..., self.n_critic:]
 
     def gate(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(angle(w, w_prev), stepped = angle <= epsilon); forgets z, A, b by beta where stepped (2.53)
-        and stores w as w_prev. An all-zero w or w_prev has angle pi and never steps."""
-        nw, np_ = w.norm(dim=-1), self.w_prev.norm(dim=-1)
-        cos = (w * self.w_prev).sum(-1) / (nw * np_).clamp_min(torch.finfo(w.dtype).tiny)
+        """(angle(w, w_{t-lag}), stepped = angle <= epsilon); forgets z, A, b by beta where stepped (2.53)
+        and pushes w into ``w_prev``. An all-zero w or w_{t-lag} has angle pi and never steps."""
+        old = self.w_prev[..., 0, :]
+        nw, np_ = w.norm(dim=-1), old.norm(dim=-1)
+        cos = (w * old).sum(-1) / (nw * np_).clamp_min(torch.finfo(w.dtype).tiny)
         valid = (nw > 0) & (np_ > 0)
         angle = torch.where(valid, cos.clamp(-1, 1).acos(), torch.full_like(cos, math.pi))
         stepped = valid & (angle <= self.epsilon)
@@ -93,7 +98,7 @@ class LSTDQ(nn.Module):
         self.z.mul_(forget.unsqueeze(-1))
         self.A.mul_(forget[..., None, None])
         self.b.mul_(forget.unsqueeze(-1))
-        self.w_prev.copy_(w)
+        self.w_prev.copy_(torch.cat([self.w_prev[..., 1:, :], w.unsqueeze(-2).to(self.w_prev)], -2))
         return angle, stepped
 
     def step(self, phi, phi_next, score, reward, terminal, start) -> dict[str, torch.Tensor]:
@@ -122,6 +127,7 @@ class NACLoss(EpisodicLoss):
         critic_features: phi(s), a module with ``out_features`` (e.g. ``QuadraticFeatures(4)``, 6.3.3).
         lmbda, gamma, beta, epsilon: 0.8, 0.95, 0.9, pi/180 in 6.3.3 and 6.4.2.
         ridge: relative Tikhonov weight of the solve (``LSTDQ``).
+        lag: compare w with the solution ``lag`` transitions earlier (1: consecutive, 3.5).
 
     Example:
         >>> loss = NACLoss(PolicyActor(LinearGaussian(4, 1, batch_shape=(100,))), QuadraticFeatures(4))
@@ -148,7 +154,7 @@ class NACLoss(EpisodicLoss):
     _next_keys = ("observation", "reward", "done", "terminated")
 
     def __init__(self, actor: nn.Module, critic_features: nn.Module, lmbda: float = 0.8, gamma: float = 0.95,
-                 beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10):
+                 beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10, lag: int = 1):
         self._functional = False
         super().__init__()
         self.reduction = "sum"
@@ -160,7 +166,7 @@ class NACLoss(EpisodicLoss):
         params, batch_shape = actor_parameters(actor)
         self._init_episodes(batch_shape)
         self.lstdq = LSTDQ(n_critic, n_per_run(params, batch_shape), batch_shape, lmbda, gamma, beta,
-                           epsilon, ridge, dtype=params[0].dtype)
+                           epsilon, ridge, lag, dtype=params[0].dtype)
 
     def reset(self) -> None:
         """Forget the critic's statistics and the episode state (a fresh learner with the same actor)."""

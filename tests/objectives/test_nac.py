@@ -231,3 +231,16 @@ def test_tensor_level_core_with_analytic_scores_equals_the_loss():
         if t >= 2 * 16:            # before A has full rank (D = 16) the solve amplifies rounding differences
             for key in ("w", "v"):
                 torch.testing.assert_close(out[key], fast[key])
+
+
+@pytest.mark.parametrize("lag", [1, 3])
+def test_angle_gate_compares_with_the_solution_lag_transitions_earlier(lag):
+    core = LSTDQ(1, 2, lag=lag, epsilon=math.radians(10), dtype=torch.float64)
+    ws = [torch.tensor([math.cos(a), math.sin(a)], dtype=torch.float64) for a in torch.linspace(0, 1, 8).tolist()]
+    for t, w in enumerate(ws):
+        angle, stepped = core.gate(w)
+        if t < lag:
+            assert angle == math.pi and not stepped
+        else:
+            truth = math.acos(float(torch.dot(w, ws[t - lag])))
+            assert abs(float(angle) - truth) < 1e-6 and bool(stepped) == (truth <= math.radians(10))
