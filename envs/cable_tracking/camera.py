@@ -100,6 +100,11 @@ class PinholeCamera:
         """Project the cable ``segments_m`` ``[S, 2, 2]`` for vehicles at ``xy_m`` ``[*B, 2]``, ``yaw`` ``[*B]``, ``altitude_m`` ``[*B]``."""
         if (altitude_m <= 0).any() or not torch.isfinite(altitude_m).all():
             raise ValueError("altitude_m: must be finite and > 0")
+        return self.project(segments_m, xy_m, yaw, altitude_m, thickness_m)
+
+    def project(self, segments_m: torch.Tensor, xy_m: torch.Tensor, yaw: torch.Tensor, altitude_m: torch.Tensor,
+                thickness_m: float = 0.0) -> CableView:
+        """``view`` without the input check (the env's step path: altitudes already positive)."""
         seg = segments_m.to(xy_m.dtype)
         p0 = self.to_image(seg[:, 0], xy_m, yaw, altitude_m)  # [*B, S, 2]
         d = self.to_image(seg[:, 1], xy_m, yaw, altitude_m) - p0

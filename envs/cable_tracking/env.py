@@ -284,7 +284,7 @@ class CableTrackingEnv(EnvBase):
     def _measure(self, pose: torch.Tensor) -> torch.Tensor:
         """True (Theta, x_g, visible) ``[..., 3]`` of vehicles at ``pose`` ``[..., 6]``."""
         altitude = (SEABED_DEPTH_M - pose[..., 2]).clamp_min(1e-3)
-        v = self.camera.view(self._segments, pose[..., :2], pose[..., 5], altitude, self.layout.thickness_m)
+        v = self.camera.project(self._segments, pose[..., :2], pose[..., 5], altitude, self.layout.thickness_m)
         return torch.stack([v.theta, v.x_g, v.visible.to(pose.dtype)], -1)
 
     def _perturb(self, meas: torch.Tensor, pending: torch.Tensor) -> torch.Tensor:
@@ -373,9 +373,8 @@ class CableTrackingEnv(EnvBase):
         return next_state, reward.unsqueeze(-1), terminated.unsqueeze(-1)
 
     def advance(self, state: torch.Tensor, action: torch.Tensor):
-        """One step of ``dt_s``: ``(next_state, reward, terminated, truncated)``, the last three ``[...]``."""
-        check_shape("action", action, (*state.shape[:-1], 2))
-        check_finite("action", action)
+        """One step of ``dt_s``: ``(next_state, reward, terminated, truncated)``, the last three ``[...]``
+        (inputs unchecked, as ``transition``; ``_step`` checks them)."""
         obs = state[..., _OBS]
         a = action.to(state.dtype).clamp(-1.0, 1.0)
         count = state[..., _COUNT] + 1
@@ -417,6 +416,16 @@ class CableTrackingEnv(EnvBase):
         next_state = self._pack(next_obs, visible, r_sway, r_yaw, count, vehicle, meas, reported[..., :2],
                                 direction, completed)
         return next_state, reward, lost, truncated
+
+    @staticmethod
+    def observation(state: torch.Tensor) -> torch.Tensor:
+        """(Theta, dTheta/dt, x_g, dx_g/dt) ``[..., 4]`` of a state vector."""
+        return state[..., _OBS]
+
+    @staticmethod
+    def dof_rewards(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The continuous sway and yaw rewards (6.4.2) of the step that led to ``state``, ``[...]`` each."""
+        return state[..., _R_SWAY], state[..., _R_YAW]
 
     @staticmethod
     def vehicle_state(state: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -461,8 +470,10 @@ class CableTrackingEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = tensordict.get("state").to(self.dtype)
+        state, action = tensordict.get("state").to(self.dtype), tensordict.get("action")
         check_shape("state", state, (*self.batch_size, STATE_DIM))
-        next_state, reward, terminated, truncated = self.advance(state, tensordict.get("action"))
+        check_shape("action", action, (*self.batch_size, 2))
+        check_finite("action", action)
+        next_state, reward, terminated, truncated = self.advance(state, action)
         self._world = next_state
         return self._output(next_state, reward, terminated, truncated)

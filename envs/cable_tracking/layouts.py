@@ -47,6 +47,10 @@ class CableLayout:
         if not (self.thickness_m >= 0 and math.isfinite(self.thickness_m)):
             raise ValueError(f"thickness_m: must be finite and >= 0, got {self.thickness_m}")
         object.__setattr__(self, "vertices_m", v)
+        seg = (v[1:] - v[:-1]).norm(dim=-1)
+        # cached: the step path (and torch.compile) must not read tensors back to Python
+        object.__setattr__(self, "_cumulative", torch.cat([seg.new_zeros(1), seg.cumsum(0)]))
+        object.__setattr__(self, "_length", float(self._cumulative[-1]))
 
     @property
     def segments_m(self) -> torch.Tensor:
@@ -56,12 +60,11 @@ class CableLayout:
     @property
     def cumulative_m(self) -> torch.Tensor:
         """Arc length at each vertex ``[P]`` (0 at the first)."""
-        seg = (self.vertices_m[1:] - self.vertices_m[:-1]).norm(dim=-1)
-        return torch.cat([seg.new_zeros(1), seg.cumsum(0)])
+        return self._cumulative
 
     @property
     def length_m(self) -> float:
-        return float(self.cumulative_m[-1])
+        return self._length
 
     def locate(self, s_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Point ``[..., 2]`` and heading ``[...]`` (rad) of the cable at arc length ``s_m`` (clamped to the cable)."""

@@ -1,0 +1,36 @@
+"""Reference levels for the cable-tracking learning curves: a hand-written proportional controller
+on (x_g, Theta) and the do-nothing policy, on the env's own start law (6.2.1)."""
+
+from __future__ import annotations
+
+import torch
+
+from .env import CableTrackingEnv
+
+PROPORTIONAL_GAINS = (2.0, 0.5, 2.0, 0.3)
+"""(x_g, dx_g/dt, Theta, dTheta/dt) gains: sway towards the cable, yaw along it."""
+
+
+def proportional_action(obs: torch.Tensor, gains=PROPORTIONAL_GAINS) -> torch.Tensor:
+    """(a_sway, a_yaw) = (k1 x_g + k2 dx_g/dt, k3 Theta + k4 dTheta/dt), clipped to [-1, 1] (obs ``[..., 4]``)."""
+    theta, dtheta, x_g, dx_g = obs.unbind(-1)
+    return torch.stack([gains[0] * x_g + gains[1] * dx_g, gains[2] * theta + gains[3] * dtheta], -1).clamp(-1, 1)
+
+
+def zero_action(obs: torch.Tensor) -> torch.Tensor:
+    """No sway, no yaw: the vehicle only surges while the cable is in the reward-0 zone."""
+    return obs.new_zeros(*obs.shape[:-1], 2)
+
+
+@torch.no_grad()
+def mean_return(policy, starts: int, seed: int = 0, **env_kwargs) -> float:
+    """Mean episode return of a deterministic ``policy(obs) -> action`` over ``starts`` episodes."""
+    env = CableTrackingEnv(batch_size=(starts,), seed=seed, **env_kwargs)
+    state = env.reset()["state"]
+    total = torch.zeros(starts, dtype=torch.float64)
+    alive = torch.ones(starts, dtype=torch.bool)
+    for _ in range(env.max_steps):
+        state, reward, terminated, _ = env.advance(state, policy(env.observation(state)))
+        total += reward.double() * alive
+        alive &= ~terminated
+    return float(total.mean())

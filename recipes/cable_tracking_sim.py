@@ -1,0 +1,202 @@
+"""Thesis 6.2: GPOMDP on the simulated Ictineu cable-tracking task, the 4-3-2 ANN against two
+10 x 10-cell barycentric sub-policies.
+
+    python recipes/cable_tracking_sim.py --out results/cable_tracking_sim   # full: 2 x 100 runs x 2000 episodes
+    python recipes/cable_tracking_sim.py --quick --out /tmp/cts             # about a minute
+
+Metric: the discrete reward per episode (6.2.1: 0 in the zone, -1 elsewhere in the image, -10 when
+the cable is lost; 150-step episodes; higher is better). Figures like 34 (ANN), 37 (barycentric)
+and 38 (both), with the levels of a hand-written proportional controller and of doing nothing on
+the same start law. Both policies are Gaussian around their outputs: N(a | mu(s), sigma^2 I) with
+the fixed sigma^2 of 6.4 (6.2 gives none); actions are clipped to [-1, 1] by the env.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from auv_torchrl.envs.cable_tracking import CableTrackingEnv
+from auv_torchrl.envs.cable_tracking.env import OBS_BOUNDS, START_UNIFORMS
+from auv_torchrl.envs.cable_tracking.references import mean_return, proportional_action, zero_action
+from auv_torchrl.modules import ANN, BarycentricInterpolator, GaussianHead, uniform_mesh
+from auv_torchrl.training.cli import parse_args
+from auv_torchrl.training.learners import OnlineGPOMDP
+from auv_torchrl.training.plots import plot_learning_curves
+from auv_torchrl.training import report
+from auv_torchrl.training.report import AlgoResult, write_results
+from auv_torchrl.training.runner import BatchedRunner, init_streams
+
+
+@dataclass
+class Args:
+    """Cable tracking in simulation (6.2): GPOMDP with the 4-3-2 ANN vs barycentric sub-policies."""
+
+    runs: int = 100
+    """independent runs per approximator (the thesis's 100), one batch"""
+    episodes: int = 2000
+    """episodes per run (6.2.2)"""
+    seed: int = 0
+    """experiment seed: run r's streams come from (seed, r)"""
+    out: str = "results/cable_tracking_sim"
+    """output folder: summary.json, curves.npz, report.md, PNG figures, checkpoints/"""
+    quick: bool = False
+    """tiny preset (3 runs x 20 episodes, no compilation) for CI"""
+    resume: bool = False
+    """continue from the checkpoints in OUT/checkpoints"""
+    lmbda: float = 0.98
+    """GPOMDP eligibility decay (6.2.2, 6.2.3)"""
+    alpha: float = 0.001
+    """GPOMDP learning rate (6.2.2, 6.2.3)"""
+    sigma2: float = 0.1
+    """exploration variance of the Gaussian policies (not given in 6.2; the value of 6.4.2)"""
+    hidden: int = 3
+    """ANN hidden tanh units (4-3-2, 18 weights, no biases; fig. 33)"""
+    divisions: int = 10
+    """barycentric cells per axis (10 x 10 cells, 121 nodes per sub-policy; 6.2.3)"""
+    init_bound: float = 1.0
+    """barycentric node values start U(-b, b) ("randomly initialized", 6.2.3)"""
+    reference_starts: int = 1000
+    """episodes per reference level"""
+    compile: bool = True
+    """torch.compile the batched transition (off in --quick)"""
+    checkpoint_every: int = 20_000
+    """batched steps between checkpoints"""
+    progress: bool = True
+    """tqdm progress bars"""
+
+
+QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
+THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
+
+
+class RunnerTask:
+    """A ``CableTrackingEnv`` as a ``BatchedRunner`` task: the runner carries the env's state vector
+    (the observation in its first 4 columns); ``obs_dim`` is the runner's count of start uniforms."""
+
+    def __init__(self, env: CableTrackingEnv):
+        self.env, self.max_steps, self.obs_dim = env, env.max_steps, START_UNIFORMS
+
+    def start_states(self, u: torch.Tensor) -> torch.Tensor:
+        return self.env.start_states(u)
+
+    def transition(self, state: torch.Tensor, action: torch.Tensor):
+        return self.env.transition(state, action)
+
+
+class Observed:
+    """A runner learner acting on the observation part of the task's state, with one exploration
+    uniform per action dimension (a_sway, a_yaw)."""
+
+    n_uniforms = 2
+
+    def __init__(self, learner):
+        self.learner = learner
+
+    def act(self, state, u):
+        return self.learner.act(CableTrackingEnv.observation(state), u)
+
+    def update(self, state, action, reward, next_state, terminated, done, active):
+        self.learner.update(CableTrackingEnv.observation(state), action, reward,
+                            CableTrackingEnv.observation(next_state), terminated, done, active)
+
+    def state_dict(self) -> dict:
+        return self.learner.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.learner.load_state_dict(state)
+
+
+class SubPolicyMeans(nn.Module):
+    """(a_sway, a_yaw) from two 2-D modules (6.2.3, figs. 35-36): sway on (x_g, dx_g/dt), yaw on
+    (Theta, dTheta/dt) of the observation (Theta, dTheta/dt, x_g, dx_g/dt)."""
+
+    in_features, out_features = 4, 2
+
+    def __init__(self, sway: nn.Module, yaw: nn.Module):
+        super().__init__()
+        self.sway, self.yaw = sway, yaw
+        self.batch_shape = sway.batch_shape
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.sway(obs[..., 2:]), self.yaw(obs[..., :2])], -1)
+
+    def per_sample_grads(self, obs: torch.Tensor, delta: torch.Tensor) -> dict[str, torch.Tensor]:
+        grads = {f"sway.{k}": g for k, g in self.sway.per_sample_grads(obs[..., 2:], delta[..., :1]).items()}
+        return grads | {f"yaw.{k}": g for k, g in self.yaw.per_sample_grads(obs[..., :2], delta[..., 1:]).items()}
+
+
+def barycentric_sub_policies(runs: int, divisions: int, init_bound: float, streams) -> SubPolicyMeans:
+    """Two barycentric meshes over the observation bounds of 6.2.1, ``divisions`` cells per axis."""
+    theta, dtheta, x_g, dx_g = OBS_BOUNDS
+
+    def mesh(a, b):
+        return BarycentricInterpolator(uniform_mesh((-a, -b), (a, b), divisions), 1, batch_shape=(runs,),
+                                       init_bound=init_bound, streams=streams)
+
+    return SubPolicyMeans(mesh(x_g, dx_g), mesh(theta, dtheta))
+
+
+def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
+    """Both approximators' learning curves, the reference levels and what was run."""
+    out = Path(args.out)
+    task = RunnerTask(CableTrackingEnv(batch_size=(args.runs, 1), reward="discrete"))
+    refs = {"proportional controller": mean_return(proportional_action, args.reference_starts, args.seed),
+            "no action": mean_return(zero_action, args.reference_starts, args.seed)}
+    means = {"gpomdp_ann": ANN(4, args.hidden, 2, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)),
+             "gpomdp_barycentric": barycentric_sub_policies(args.runs, args.divisions, args.init_bound,
+                                                            init_streams(args.runs, args.seed))}
+    results, walls, steps = {}, {}, {}
+    for name, mean in means.items():
+        learner = Observed(OnlineGPOMDP(GaussianHead(mean, args.sigma2), args.lmbda, args.alpha))
+        runner = BatchedRunner(task, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
+                               metric="return", compile=args.compile)
+        t0 = time.perf_counter()
+        res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
+                         resume=args.resume, progress=name if args.progress else False)
+        walls[name], steps[name] = time.perf_counter() - t0, res.steps
+        results[name] = AlgoResult(res.curves.numpy(), "reward per episode", False, *THESIS[name],
+                                   notes=f"{args.runs} runs x {args.episodes} episodes (thesis 100 x 2000)")
+    what = (f"Ran: online GPOMDP (Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}) with Gaussian policies "
+            f"(sigma^2 {args.sigma2}) around a 4-{args.hidden}-2 tanh ANN without biases and around two "
+            f"{args.divisions} x {args.divisions}-cell barycentric sub-policies (sway on (x_g, dx_g/dt), yaw on "
+            f"(Theta, dTheta/dt), node values U(-{args.init_bound}, {args.init_bound})), {args.runs} runs x "
+            f"{args.episodes} episodes each, in " + ", ".join(f"{walls[k]:.0f} s ({steps[k]} batched steps) for {k}"
+                                                              for k in results) +
+            f". Env: CableTrackingEnv (Ictineu AUV model, 0.8 m altitude, dt 0.1 s, 150-step episodes, discrete "
+            f"reward, straight 9 m cable, random starts with the cable anywhere in the image). Seed {args.seed}.")
+    return results, refs, what
+
+
+def figures(out: Path, results: dict[str, AlgoResult], refs: dict[str, float]) -> list[Path]:
+    """Figures like 34 (ANN), 37 (barycentric) and 38 (both)."""
+    sums = {k: r.summary for k, r in results.items()}
+    label = "reward per episode"
+    return [plot_learning_curves(out / "fig34_gpomdp_ann.png", {"gpomdp_ann": sums["gpomdp_ann"]}, references=refs,
+                                 ylabel=label, title="GPOMDP, 4-3-2 ANN (cf. fig. 34)"),
+            plot_learning_curves(out / "fig37_gpomdp_barycentric.png", {"gpomdp_barycentric": sums["gpomdp_barycentric"]},
+                                 references=refs, ylabel=label, title="GPOMDP, barycentric sub-policies (cf. fig. 37)"),
+            plot_learning_curves(out / "fig38_compare.png", sums, references=refs, ylabel=label,
+                                 title="ANN vs barycentric, simulated cable tracking (cf. fig. 38)")]
+
+
+def main(args: Args) -> dict:
+    if args.quick:
+        args = replace(args, **QUICK)
+    unknown = sorted(set(THESIS) - set(report.ALGOS))
+    if unknown:  # fail before hours of training, not at the summary
+        raise ValueError(f"results: auv_torchrl.training.report.ALGOS does not list {unknown} yet")
+    results, refs, what = train(args)
+    figs = figures(Path(args.out), results, refs)
+    return write_results(args.out, recipe="cable_tracking_sim", seed=args.seed, results=results, references=refs,
+                         title="Cable tracking in simulation (thesis 6.2): ANN vs barycentric GPOMDP",
+                         what_was_run=what, optimum=("proportional controller", refs["proportional controller"]),
+                         figures=[str(f) for f in figs])
+
+
+if __name__ == "__main__":
+    main(parse_args(Args))
