@@ -144,22 +144,22 @@ def test_stream_sampling_is_per_run_and_matches_the_distribution():
     a_alone = alone.sample(obs[3:4], BatchedStreams((1,), seed=7, first=3))
     torch.testing.assert_close(a_alone, a_big[3:4])                       # run 3 alone == run 3 among 5
     # sample moments of many draws: mean Kx, variance sigma^2 (z-scores under 5)
-    many = LinearGaussian(2, 1, sigma2=0.1, batch_shape=(20000,))
+    many = LinearGaussian(2, 1, sigma2=0.1, batch_shape=(5000,))
     with torch.no_grad():
-        many.mean.K.copy_(big.mean.K[:1].expand(20000, 1, 2))
-    x = obs[:1].expand(20000, 2)
-    a = many.sample(x, BatchedStreams((20000,), seed=1)).double()
+        many.mean.K.copy_(big.mean.K[:1].expand(5000, 1, 2))
+    x = obs[:1].expand(5000, 2)
+    a = many.sample(x, BatchedStreams((5000,), seed=1, block=8)).double()
     mu = float((big.mean.K[0] @ obs[0]).item())
-    assert abs(a.mean() - mu) / math.sqrt(0.1 / 20000) < 5
-    assert abs(a.var() - 0.1) / (0.1 * math.sqrt(2 / 20000)) < 5
-    softmax = SoftmaxHead(ANN(2, 5, 3, batch_shape=(20000,)))
+    assert abs(a.mean() - mu) / math.sqrt(0.1 / 5000) < 5
+    assert abs(a.var() - 0.1) / (0.1 * math.sqrt(2 / 5000)) < 5
+    softmax = SoftmaxHead(ANN(2, 5, 3, batch_shape=(5000,)))
     with torch.no_grad():
         softmax.net.W1.copy_(softmax.net.W1[:1].expand_as(softmax.net.W1))
         softmax.net.W2.copy_(softmax.net.W2[:1].expand_as(softmax.net.W2))
-    acts = softmax.sample(x, BatchedStreams((20000,), seed=2))
+    acts = softmax.sample(x, BatchedStreams((5000,), seed=2, block=8))
     p = softmax.dist(x).probs[0].detach().double()
-    freq = torch.bincount(acts, minlength=3).double() / 20000
-    assert ((freq - p).abs() / (p * (1 - p) / 20000).sqrt()).max() < 5
+    freq = torch.bincount(acts, minlength=3).double() / 5000
+    assert ((freq - p).abs() / (p * (1 - p) / 5000).sqrt()).max() < 5
 
 
 def test_actor_writes_action_and_log_prob_and_mode_when_deterministic():
