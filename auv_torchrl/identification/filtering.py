@@ -95,11 +95,12 @@ def filter_trial(trial: Trial, cfg: FilterConfig | None = None) -> FilteredTrial
     taps = firwin(cfg.numtaps, cfg.cutoff_hz, window="hamming", fs=1.0 / dt)
     raw = trial.pose.copy()
     raw[:, 3:] = np.unwrap(raw[:, 3:], axis=0)
-    pose = filtfilt(taps, [1.0], raw, axis=0)
+    pose = np.ascontiguousarray(filtfilt(taps, [1.0], raw, axis=0))     # filtfilt returns reversed views
     rate = savgol_filter(pose, window, cfg.savgol_order, deriv=1, delta=dt, axis=0)
     velocity = body_velocity(pose, rate)
     accel = savgol_filter(velocity, window, cfg.savgol_order, deriv=1, delta=dt, axis=0)
-    tau = savgol_filter(filtfilt(taps, [1.0], trial.tau, axis=0), window, cfg.savgol_order, axis=0)
+    tau = np.ascontiguousarray(savgol_filter(filtfilt(taps, [1.0], trial.tau, axis=0), window,
+                                             cfg.savgol_order, axis=0))
     return FilteredTrial(trial.name, trial.dof, trial.time_s.copy(), dt, pose, tau, velocity, accel, rate, raw)
 
 

@@ -60,7 +60,7 @@ def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int
 
     Each window starts from the measured (filtered) velocity and pose and is driven by the
     logged force; the loss is the mean squared velocity error of the fitted DoFs, each divided
-    by its variance over the windows.
+    by its variance over the windows; a window counts only its own trial's DoF.
     """
     if not trials:
         raise ValueError("trials: empty")
@@ -69,6 +69,7 @@ def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int
     steps = max(1, int(round(horizon_s / (dt * decimate))))
     v0, p0, tau, target, group = _windows(trials, segments, steps, max(1, int(round(stride_s / dt))), decimate)
     n_groups = 1 if pooled else len(trials)
+    window_trial = group
     group = np.zeros_like(group) if pooled else group
     mask = np.zeros((n_groups, 6), bool)
     for g, ft in enumerate(trials):
@@ -87,7 +88,9 @@ def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int
     for t in free.values():
         t.requires_grad_(True)
     v0_t, p0_t, tau_t, target_t = (torch.as_tensor(a, dtype=f64) for a in (v0, p0, tau, target))
-    fitted = torch.as_tensor(mask[group])                    # [W, 6] DoFs in each window's loss
+    # each window's loss is on its own trial's DoF: the other DoFs only move by unlogged disturbance
+    dof_of = np.array([ft.index for ft in trials])[window_trial]
+    fitted = torch.as_tensor(np.eye(6, dtype=bool)[dof_of])   # [W, 6]
     scale = torch.as_tensor(np.maximum(target.reshape(-1, 6).var(0), 1e-8), dtype=f64)
 
     def physical():

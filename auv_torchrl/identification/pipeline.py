@@ -36,17 +36,17 @@ class Identification:
     filtered: list[FilteredTrial]
     segments: list[list[tuple[int, int]]]
 
-    def params(self, base: VehicleParams, source: dict[str, Aggregate] | None = None,
+    def params(self, base: VehicleParams, source: dict[str, dict[str, float]] | None = None,
                heave_from_sway: bool = True) -> VehicleParams:
-        """``base`` with the identified DoFs' damping, added mass and tau_p replaced by the
-        averages (``source`` defaults to the integral-LS ones); heave copies sway's damping and
-        added mass when heave was not identified (4.4.5)."""
-        source = source if source is not None else self.per_dof
+        """``base`` with the identified DoFs' damping, added mass and tau_p replaced by
+        ``source`` (``{dof: {param: value}}``, default the integral-LS averages); heave copies
+        sway's damping and added mass when heave was not identified (4.4.5)."""
+        source = source if source is not None else {dof: agg.mean for dof, agg in self.per_dof.items()}
         fields = {k: getattr(base, k).detach().clone() for k in ("linear_damping", "quadratic_damping",
                                                                   "added_mass", "tau_p")}
-        for dof, agg in source.items():
+        for dof, values in source.items():
             i = DOFS.index(dof)
-            for key, value in agg.mean.items():
+            for key, value in values.items():
                 if key in fields:
                     fields[key][i] = value
         if heave_from_sway and "sway" in source and "heave" not in source:
@@ -60,7 +60,8 @@ def identify(trials: list[Trial], known: VehicleParams, *, cfg: FilterConfig | N
              max_delay_s: float = 0.2, outlier_k: float = 5.0) -> Identification:
     """Run phases 2 - 5 of 4.4 on ``trials``. ``known`` supplies the measured mass and inertia
     (eq. 4.20). A trial is dropped when no segment passes validation or when its filtered
-    velocity lags its position by more than ``max_delay_s``."""
+    velocity lags its position by more than ``max_delay_s``, or when its LS problem is
+    unusable (the report keeps the error message)."""
     cfg = cfg or FilterConfig()
     rigid = known.rigid_body_diag().detach().double()
     reports, per_trial, per_trial_std, kept_ft, kept_seg = [], {}, {}, [], []
@@ -74,9 +75,13 @@ def identify(trials: list[Trial], known: VehicleParams, *, cfg: FilterConfig | N
         if abs(delay.lag_s) > max_delay_s:
             reports.append(TrialReport(trial.name, trial.dof, False, f"delay {delay.lag_s:+.2f} s", segs, delay))
             continue
-        ls = integral_least_squares(ft.time_s, ft.velocity[:, ft.index], ft.tau[:, ft.index], terms,
-                                    horizon, segs, name=trial.name)
-        est = to_physical(ls, float(rigid[ft.index]))
+        try:
+            ls = integral_least_squares(ft.time_s, ft.velocity[:, ft.index], ft.tau[:, ft.index], terms,
+                                        horizon, segs, name=trial.name)
+            est = to_physical(ls, float(rigid[ft.index]))
+        except ValueError as err:     # one unusable trial (e.g. no excitation left) is rejected, named
+            reports.append(TrialReport(trial.name, trial.dof, False, f"LS: {err}", segs, delay))
+            continue
         reports.append(TrialReport(trial.name, trial.dof, True, "", segs, delay, est))
         per_trial.setdefault(trial.dof, {})[trial.name] = {k: v[0] for k, v in est.items() if k != "total_mass"}
         per_trial_std.setdefault(trial.dof, {})[trial.name] = {k: v[1] for k, v in est.items() if k != "total_mass"}

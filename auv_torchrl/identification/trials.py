@@ -97,7 +97,7 @@ class SensorNoise:
 
 def synthesize_trials(dof: str, n_trials: int, seed: int, vehicle: AUV | None = None, *,
                       duration_s: float = 80.0, dt_s: float = 0.1, noise: SensorNoise | None = None,
-                      disturbance_N: float = 0.1, amplitude: tuple[float, float] | None = None,
+                      disturbance_N: float = 0.05, amplitude: tuple[float, float] | None = None,
                       umbilical_trials: tuple[int, ...] = (), first: int = 0,
                       name_prefix: str | None = None) -> list[Trial]:
     """Decoupled STEP trials of the ground-truth ``vehicle`` (default: the Ictineu of table 2).
@@ -137,7 +137,7 @@ def synthesize_trials(dof: str, n_trials: int, seed: int, vehicle: AUV | None = 
         pose0 = torch.zeros(n_trials, 6, dtype=dtype)
         pose0[:, 5] = torch.as_tensor(heading, dtype=dtype)
         _, pose = rollout_body_forces(vehicle.params.as_dict(), torch.zeros(n_trials, 6, dtype=dtype), pose0,
-                                      logged + torch.as_tensor(disturbance, dtype=dtype), dt_s, n_sub=2,
+                                      logged + torch.as_tensor(disturbance, dtype=dtype), dt_s, n_sub=1,
                                       current_world=vehicle.current_world_mps)
     pose = pose[:, :n].double().numpy()
     sigma = np.array([noise.position_m] * 2 + [noise.depth_m] + [noise.attitude_rad] * 2 + [noise.heading_rad])

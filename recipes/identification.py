@@ -1,0 +1,251 @@
+"""Thesis chapter 4: identification of the Ictineu AUV (surge, sway, yaw) from STEP trials.
+
+    python recipes/identification.py --out results/identification           # full: 10 trials per DoF
+    python recipes/identification.py --quick --out /tmp/ident                # well under a minute
+
+There are no Ictineu logs here, so the "real" trials come from the ground-truth model (table 2)
+with sensor noise (1 cm position, 0.3 deg heading), an unlogged slowly varying disturbance in
+every DoF and, per DoF, one trial with a 3 N umbilical pull that validation has to catch. The
+pipeline of 4.4 (validation, FIR + Savitzky-Golay filtering, delay check, integral LS of eqs.
+4.28 - 4.32, outlier rejection and averaging) gives the table-2 analogue; the gradient fit
+(backpropagation through the coupled model, started from the LS estimate) gives a second
+estimate, per trial and pooled. Held-out 80 s trials are re-simulated open loop from the logged
+force (figs. 17 - 19) and the position drift after 80 s is reported beside the thesis's < 30 cm.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from auv_torchrl.auv import DOFS, VehicleParams, rollout_body_forces  # noqa: E402
+from auv_torchrl.identification import (aggregate, filter_trial, gradient_fit, identify,  # noqa: E402
+                                        synthesize_trials)
+from auv_torchrl.training.cli import parse_args  # noqa: E402
+from auv_torchrl.training.io import save_figure, write_json, write_text  # noqa: E402
+
+
+@dataclass
+class Args:
+    """Identification of the Ictineu model (thesis chapter 4) on synthetic trials."""
+
+    seed: int = 0
+    """experiment seed: trial i of a DoF draws from (seed, i)"""
+    out: str = "results/identification"
+    """output folder: summary.json, report.md, PNG figures"""
+    quick: bool = False
+    """small preset that ends well under a minute"""
+    trials: int = 10
+    """identification trials per DoF (the last one carries the umbilical pull)"""
+    duration_s: float = 80.0
+    """length of each identification trial"""
+    heldout_s: float = 80.0
+    """length of the held-out trial per DoF (figs. 17 - 19: about 80 s)"""
+    dt_s: float = 0.1
+    """sampling interval of the logs (10 Hz)"""
+    gd_iterations: int = 40
+    """L-BFGS iterations of each gradient fit"""
+    gd_horizon_s: float = 5.0
+    """simulated window of the gradient fit's multi-step loss"""
+
+
+QUICK = dict(trials=4, duration_s=60.0, gd_iterations=15)
+IDENTIFIED = ("surge", "sway", "yaw")
+PARAMS = {"linear_damping": "D_L", "added_mass": "M_A", "tau_p": "tau_p"}
+# Table 2 of the thesis, typed in as printed (its row "Z" is yaw)
+TABLE2 = {"surge": {"linear_damping": 10.974, "added_mass": 26.472, "tau_p": 0.326},
+          "sway": {"linear_damping": 12.286, "added_mass": 29.235, "tau_p": -0.033},
+          "yaw": {"linear_damping": 3.183, "added_mass": 7.674, "tau_p": -0.013}}
+UNITS = {"surge": ("N/(m/s)", "kg", "N"), "sway": ("N/(m/s)", "kg", "N"), "yaw": ("N m/(rad/s)", "kg m^2", "N m")}
+THESIS_DRIFT_M = 0.30
+
+
+def _gd_aggregate(fit, dof):
+    return aggregate({name: est[dof] for name, est in fit.estimates.items() if dof in est})
+
+
+def _simulate(models: dict[str, VehicleParams], fts: list, taus: list) -> dict[str, list]:
+    """Open-loop re-simulation of held-out trials from their first filtered state and logged
+    force, every (model, trial) pair one vehicle of a single batch. Returns {model: [(v, pose)]}."""
+    pairs = [(m, k) for m in models for k in range(len(fts))]
+    dicts = {m: p.as_dict() for m, p in models.items()}
+    batched = {key: torch.stack([torch.as_tensor(dicts[m][key]).detach().double() for m, _ in pairs])
+               for key in dicts[next(iter(models))] if key != "gravity_mps2"}
+    batched["gravity_mps2"] = next(iter(models.values())).gravity_mps2
+    v0 = torch.as_tensor(np.stack([fts[k].velocity[0] for _, k in pairs]))
+    p0 = torch.as_tensor(np.stack([fts[k].pose[0] for _, k in pairs]))
+    tau = torch.as_tensor(np.stack([taus[k][:-1] for _, k in pairs]))
+    with torch.no_grad():
+        v, pose = rollout_body_forces(batched, v0, p0, tau, fts[0].dt_s)
+    out = {m: [None] * len(fts) for m in models}
+    for j, (m, k) in enumerate(pairs):
+        out[m][k] = (v[j].numpy(), pose[j].numpy())
+    return out
+
+
+def _along(dof, ft, pose):
+    """Position of the DoF: yaw angle, or distance travelled along the body axis of a linear DoF
+    (increments projected on the heading of the moment), as in the decoupled figs. 17 - 18."""
+    i = DOFS.index(dof)
+    if i >= 3:
+        return pose[:, i]
+    psi = pose[:-1, 5] + (np.pi / 2 if dof == "sway" else 0.0)
+    step = np.diff(pose[:, :2], axis=0)
+    return np.concatenate([[0.0], np.cumsum(step[:, 0] * np.cos(psi) + step[:, 1] * np.sin(psi))])
+
+
+def _plot_step(out, trial):
+    fig, ax = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    ax[0].step(trial.time_s, trial.setpoint, where="post")
+    ax[0].set_ylabel("STEP set-point [N m]")
+    ax[0].set_title(f"STEP input of a yaw trial ({trial.name}, cf. fig. 16)")
+    ax[1].plot(trial.time_s, trial.tau[:, 5], lw=0.8)
+    ax[1].set_ylabel("logged yaw moment [N m]")
+    ax[1].set_xlabel("time [s]")
+    path = save_figure(Path(out) / "fig16_step_input.png", fig, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_heldout(out, fig_no, dof, ft, sims):
+    i = DOFS.index(dof)
+    unit_v, unit_p = ("m/s", "m") if i < 3 else ("rad/s", "rad")
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ax[0].plot(ft.time_s, ft.velocity[:, i], "k", lw=1.0, label="measured (filtered)")
+    ax[1].plot(ft.time_s, _along(dof, ft, ft.raw_pose), "k", lw=1.0, label="measured")
+    for label, (v, pose) in sims.items():
+        ax[0].plot(ft.time_s, v[:, i], lw=1.0, label=f"simulated ({label})")
+        ax[1].plot(ft.time_s, _along(dof, ft, pose), lw=1.0, label=f"simulated ({label})")
+    ax[0].set_ylabel(f"{dof} velocity [{unit_v}]")
+    ax[1].set_ylabel(f"{dof} position [{unit_p}]")
+    ax[1].set_xlabel("time [s]")
+    ax[0].legend(fontsize=8)
+    ax[0].set_title(f"Held-out {dof} trial: measured vs simulated (cf. fig. {fig_no})")
+    path = save_figure(Path(out) / f"fig{fig_no}_{dof}_heldout.png", fig, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(args: Args) -> dict:
+    if args.quick:
+        args = replace(args, **QUICK)
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    truth = VehicleParams.ictineu(dtype=torch.float64)
+    trials, heldout = [], {}
+    for k, dof in enumerate(IDENTIFIED):
+        seed = args.seed * 10 + k           # each DoF its own family of streams
+        trials += synthesize_trials(dof, args.trials, seed, duration_s=args.duration_s, dt_s=args.dt_s,
+                                    umbilical_trials=(args.trials - 1,))
+        heldout[dof] = synthesize_trials(dof, 1, seed, duration_s=args.heldout_s, dt_s=args.dt_s, first=1000,
+                                         name_prefix=f"{dof}_heldout")[0]
+    res = identify(trials, truth)
+    ls_params = res.params(truth)
+    per_trial = gradient_fit(res.filtered, res.segments, ls_params, horizon_s=args.gd_horizon_s,
+                             iterations=args.gd_iterations)
+    pooled = gradient_fit(res.filtered, res.segments, ls_params, pooled=True, horizon_s=args.gd_horizon_s,
+                          iterations=args.gd_iterations)
+    gd = {dof: _gd_aggregate(per_trial, dof) for dof in IDENTIFIED}
+    gd_params = res.params(truth, source={dof: agg.mean for dof, agg in gd.items()})
+    pooled_params = res.params(truth, source=pooled.estimates["pooled"])
+
+    table, summary_dofs = [], {}
+    for dof in IDENTIFIED:
+        i = DOFS.index(dof)
+        summary_dofs[dof] = {}
+        for key, short in PARAMS.items():
+            t = float(getattr(truth, key).detach()[i])
+            entry = {"truth": t, "thesis": TABLE2[dof][key]}
+            for method, agg in (("integral_ls", res.per_dof[dof]), ("gradient", gd[dof])):
+                est, std = agg.mean[key], agg.std[key]
+                entry[method] = {"estimate": est, "std": std, "rel_error": abs(est - t) / abs(t),
+                                 "n_trials": len(agg.kept)}
+            pe = pooled.estimates["pooled"][dof][key]
+            entry["gradient_pooled"] = {"estimate": pe, "rel_error": abs(pe - t) / abs(t)}
+            summary_dofs[dof][key] = entry
+            table.append((dof, short, UNITS[dof][list(PARAMS).index(key)], entry))
+
+    figs = [_plot_step(out, next(t for t in trials if t.dof == "yaw"))]
+    fts = [filter_trial(heldout[dof]) for dof in IDENTIFIED]
+    models = {"integral LS": ls_params, "gradient": gd_params, "gradient_pooled": pooled_params,
+              "ground truth": truth}
+    sims = _simulate(models, fts, [heldout[dof].tau for dof in IDENTIFIED])
+    drift = {}
+    for k, (fig_no, dof, ft) in enumerate(zip((17, 18, 19), IDENTIFIED, fts)):
+        meas = _along(dof, ft, ft.raw_pose)
+        drift[dof] = {m: float(abs(_along(dof, ft, sims[m][k][1])[-1] - meas[-1])) for m in models}
+        drift[dof]["unit"] = "m" if DOFS.index(dof) < 3 else "rad"
+        figs.append(_plot_heldout(out, fig_no, dof, ft, {m: sims[m][k] for m in models if m != "gradient_pooled"}))
+
+    reports = [{"name": r.name, "dof": r.dof, "kept": r.kept, "reason": r.reason,
+                "valid_s": sum(b - a for a, b in r.segments) * args.dt_s, "delay_s": r.delay.lag_s}
+               for r in res.reports]
+    wall = time.perf_counter() - t0
+    summary = {"recipe": "identification", "seed": args.seed, "args": asdict(args), "per_dof": summary_dofs,
+               "drift_after_heldout": drift, "heldout_s": args.heldout_s, "thesis_surge_drift_m": THESIS_DRIFT_M,
+               "trials": reports, "gradient_fit": {"per_trial_final_loss": per_trial.loss_history[-1],
+                                                   "pooled_final_loss": pooled.loss_history[-1],
+                                                   "windows": per_trial.n_windows},
+               "wall_s": wall, "figures": [p.name for p in figs]}
+    write_json(out / "summary.json", summary)
+    write_text(out / "report.md", _report(args, summary, table, wall))
+    return summary
+
+
+def _report(args, summary, table, wall) -> str:
+    lines = ["# Identification of the Ictineu AUV (thesis chapter 4)", "",
+             f"Ran: {args.trials} synthetic STEP trials of {args.duration_s:g} s per DoF (surge, sway, yaw) at "
+             f"{1 / args.dt_s:g} Hz, seed {args.seed}, one held-out {args.heldout_s:g} s trial per DoF; ground truth "
+             f"= table 2; known mass 55 kg and I_zz 4.583 kg m^2 (eq. 4.20). Integral LS with the one-step "
+             f"regression of eq. 4.31 (quadratic damping left out, as in table 2); gradient fit: L-BFGS "
+             f"({args.gd_iterations} iterations) through {args.gd_horizon_s:g} s windows of the coupled model, "
+             f"started from the LS estimate, per trial and pooled. Wall time {wall:.0f} s.", "",
+             "The ground truth *is* table 2, so the thesis column equals the truth column: what is compared with "
+             "the thesis is that its pipeline recovers its own numbers from noisy trials, and the drift.", "",
+             "| DoF | parameter | integral LS (mean ± std over trials) | gradient fit (mean ± std) | "
+             "gradient, pooled | truth | thesis (table 2) |",
+             "|---|---|---|---|---|---|---|"]
+    for dof, short, unit, e in table:
+        ls, gd = e["integral_ls"], e["gradient"]
+        lines.append(f"| {dof} | {short} [{unit}] | {ls['estimate']:.3f} ± {ls['std']:.3f} "
+                     f"({100 * ls['rel_error']:.1f}%) | {gd['estimate']:.3f} ± {gd['std']:.3f} "
+                     f"({100 * gd['rel_error']:.1f}%) | {e['gradient_pooled']['estimate']:.3f} | "
+                     f"{e['truth']:.3f} | {e['thesis']:.3f} |")
+    lines += ["", "Percentages: relative error of the mean against the truth. tau_p of sway and yaw is tiny "
+              "(-0.033 N, -0.013 N m) against its scatter, so its relative error says little; read it against "
+              "the std.", "", "## Long-horizon simulation of held-out trials (figs. 17 - 19)", "",
+              "Position of a DoF: distance travelled along its body axis (yaw: the angle); drift = |simulated - "
+              "measured| at the end of the run.", "",
+              "| DoF | drift after the run: integral LS | gradient | gradient, pooled | ground-truth model |",
+              "|---|---|---|---|---|"]
+    for dof, d in summary["drift_after_heldout"].items():
+        lines.append(f"| {dof} | {d['integral LS']:.3f} {d['unit']} | {d['gradient']:.3f} {d['unit']} | "
+                     f"{d['gradient_pooled']:.3f} {d['unit']} | {d['ground truth']:.3f} {d['unit']} |")
+    surge = summary["drift_after_heldout"]["surge"]
+    verdict = "within" if surge["integral LS"] < THESIS_DRIFT_M else "beyond"
+    lines += ["", f"Surge position drift after {summary['heldout_s']:g} s: {surge['integral LS']:.3f} m with the "
+              f"integral-LS model, {surge['gradient']:.3f} m with the gradient fit; the thesis saw less than "
+              f"{THESIS_DRIFT_M:.2f} m ({verdict} it). Even the ground-truth model drifts "
+              f"({surge['ground truth']:.3f} m): the synthetic vehicle feels an unlogged disturbance, as the real one "
+              "feels its umbilical and the water.", "", "## Trials", ""]
+    rejected = [t for t in summary["trials"] if not t["kept"]]
+    cut = [t for t in summary["trials"] if t["kept"] and t["valid_s"] < args.duration_s - 1]
+    lines.append(f"{len(summary['trials']) - len(rejected)} of {len(summary['trials'])} trials kept. "
+                 "Rejected: " + (", ".join(f"{t['name']} ({t['reason']})" for t in rejected) or "none") + ". "
+                 "Kept with segments cut by validation: "
+                 + (", ".join(f"{t['name']} ({t['valid_s']:.0f} s valid)" for t in cut) or "none") + ". "
+                 f"Largest delay found by re-integration: {max(abs(t['delay_s']) for t in summary['trials']):.2f} s.")
+    lines += ["", "Figures: " + ", ".join(summary["figures"]), ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main(parse_args(Args))

@@ -1,0 +1,42 @@
+"""recipes/identification.py --quick end to end: outputs, structure, estimates near the truth."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+# stated tolerances of the quick preset (4 trials per DoF): relative for damping and added mass
+REL_TOL = {"linear_damping": 0.15, "added_mass": 0.2}
+TAU_P_ABS = {"surge": 0.25, "sway": 0.15, "yaw": 0.03}
+
+
+def test_quick_recipe_writes_a_consistent_summary(tmp_path):
+    out = tmp_path / "ident"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    subprocess.run([sys.executable, str(ROOT / "recipes" / "identification.py"), "--quick", "--seed", "1",
+                    "--out", str(out)], check=True, env=env, cwd=tmp_path, timeout=300)
+    summary = json.loads((out / "summary.json").read_text())
+    for name in ("fig16_step_input.png", "fig17_surge_heldout.png", "fig18_sway_heldout.png",
+                 "fig19_yaw_heldout.png", "report.md"):
+        assert (out / name).stat().st_size > 1000, name
+    assert set(summary["per_dof"]) == {"surge", "sway", "yaw"}
+    for dof, params in summary["per_dof"].items():
+        for key, entry in params.items():
+            for method in ("integral_ls", "gradient"):
+                est = entry[method]
+                assert est["n_trials"] >= 2 and est["std"] >= 0
+                if key == "tau_p":
+                    assert abs(est["estimate"] - entry["truth"]) < TAU_P_ABS[dof], (dof, key, method)
+                else:
+                    assert est["rel_error"] < REL_TOL[key], (dof, key, method)
+            assert entry["thesis"] == entry["truth"]      # the synthetic truth is table 2
+    drift = summary["drift_after_heldout"]["surge"]
+    assert all(drift[m] >= 0 for m in ("integral LS", "gradient", "ground truth"))
+    assert summary["thesis_surge_drift_m"] == 0.3
+    # the umbilical trials (the last of each DoF) are cut or rejected by validation
+    last = [t for t in summary["trials"] if t["name"].endswith("_03")]
+    assert all(not t["kept"] or t["valid_s"] < 50 for t in last)
+    report = (out / "report.md").read_text()
+    assert "table 2" in report and "0.30 m" in report
