@@ -130,15 +130,18 @@ class SubPolicyMeans(nn.Module):
         return grads | {f"yaw.{k}": g for k, g in self.yaw.per_sample_grads(obs[..., :2], delta[..., 1:]).items()}
 
 
-def barycentric_sub_policies(runs: int, divisions: int, init_bound: float, streams) -> SubPolicyMeans:
-    """Two barycentric meshes over the observation bounds of 6.2.1, ``divisions`` cells per axis."""
+def sub_policy_mesh(dof: str, runs: int, divisions: int, init_bound: float, streams) -> BarycentricInterpolator:
+    """A barycentric mesh with ``divisions`` cells per axis over a sub-policy's observation bounds
+    (6.2.1): ``"sway"`` on (x_g, dx_g/dt), ``"yaw"`` on (Theta, dTheta/dt); one output."""
     theta, dtheta, x_g, dx_g = OBS_BOUNDS
+    a, b = (x_g, dx_g) if dof == "sway" else (theta, dtheta)
+    return BarycentricInterpolator(uniform_mesh((-a, -b), (a, b), divisions), 1, batch_shape=(runs,),
+                                   init_bound=init_bound, streams=streams)
 
-    def mesh(a, b):
-        return BarycentricInterpolator(uniform_mesh((-a, -b), (a, b), divisions), 1, batch_shape=(runs,),
-                                       init_bound=init_bound, streams=streams)
 
-    return SubPolicyMeans(mesh(x_g, dx_g), mesh(theta, dtheta))
+def barycentric_sub_policies(runs: int, divisions: int, init_bound: float, streams) -> SubPolicyMeans:
+    """The two meshes of 6.2.3 as one (a_sway, a_yaw) mean."""
+    return SubPolicyMeans(*(sub_policy_mesh(d, runs, divisions, init_bound, streams) for d in ("sway", "yaw")))
 
 
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:

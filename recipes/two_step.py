@@ -1,0 +1,364 @@
+"""Thesis 6.4: the "two-step" approach. Step 1 learns the sway and yaw sub-policies in the
+simulator; step 2 transfers the NAC learner (actor, critic and LSTD-Q statistics) to the "real"
+vehicle, which keeps learning online over long runs; 6.4.6 then changes the world.
+
+    python recipes/two_step.py --out results/two_step      # full: 2 x 100 runs x 2000 episodes, then 5 tests
+    python recipes/two_step.py --quick --out /tmp/two_step  # the demo: a few minutes
+
+Step 1 (6.4.2 - 6.4.4): NAC (linear Gaussian sub-policies, sigma^2 0.1, critic [x1^2, x1 x2, x2^2, 1],
+lambda 0.8, alpha 0.01, gamma 0.95, beta 0.9, epsilon 1 deg) against GPOMDP (barycentric
+sub-policies), each sub-policy on its own observation and its own continuous reward (6.4.2);
+figures like 45 (sway) and 46 (yaw). Step 2 (6.4.5): the NAC learner of the step-1 run with the
+best final return is copied into ``tests`` "real" vehicles (``RealityGap``: perturbed model,
+noisy, dropped and delayed vision, a current, one seed per test) doing long runs along the 9 m
+cable, learning online; figures like 47 / 48 (Theta and x_g of the first run), 49 / 50 (a few
+runs of one test) and 51 (reward per run of every test). 6.4.6: the learned policy (test 0's,
+actions at the mean) on the four layouts of fig. 52 (figures like 52 - 54), and the altitude
+going 0.8 -> 1.2 m at run ``altitude_up_run`` and back at ``altitude_down_run`` while learning
+goes on (fig. 55; the same tests continued, as in the thesis).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from auv_torchrl.envs.cable_tracking import LAYOUTS, CableTrackingEnv, RealityGap  # noqa: E402
+from auv_torchrl.modules import GaussianHead, LinearGaussian, QuadraticFeatures  # noqa: E402
+from auv_torchrl.random import BatchedStreams  # noqa: E402
+from auv_torchrl.training import io, report  # noqa: E402
+from auv_torchrl.training.cli import parse_args  # noqa: E402
+from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC  # noqa: E402
+from auv_torchrl.training.plots import plot_learning_curves  # noqa: E402
+from auv_torchrl.training.report import AlgoResult, write_results  # noqa: E402
+from auv_torchrl.training.runner import BatchedRunner, init_streams  # noqa: E402
+from cable_tracking_sim import RunnerTask, sub_policy_mesh  # noqa: E402
+
+DOFS = ("sway", "yaw")
+
+
+@dataclass
+class Args:
+    """The two-step approach (6.4): NAC vs GPOMDP in simulation, then NAC online on the "real" vehicle."""
+
+    runs: int = 100
+    """independent step-1 runs per algorithm (the thesis's 100), one batch"""
+    episodes: int = 2000
+    """step-1 episodes per run (NAC converges after ~1100 (sway) / ~1400 (yaw), 6.4.4)"""
+    seed: int = 0
+    """experiment seed"""
+    out: str = "results/two_step"
+    """output folder: summary.json, curves.npz, step2.json, report.md, PNG figures, checkpoints/"""
+    quick: bool = False
+    """the demo preset: a few runs and episodes, 2 tests of a few long runs"""
+    resume: bool = False
+    """continue step 1 from the checkpoints in OUT/checkpoints"""
+    sigma2: float = 0.1
+    """variance of the Gaussian sub-policies (6.4.2)"""
+    nac_lmbda: float = 0.8
+    """NAC eligibility decay (6.4.2)"""
+    nac_alpha: float = 0.01
+    """NAC learning rate (6.4.2)"""
+    gamma: float = 0.95
+    """NAC discount (6.4.2)"""
+    beta: float = 0.9
+    """NAC forgetting factor of A and b (6.4.2)"""
+    epsilon_deg: float = 1.0
+    """NAC angle threshold between consecutive natural gradients (pi/180, 6.4.2)"""
+    gp_lmbda: float = 0.98
+    """GPOMDP eligibility decay (6.4.3 gives none: 6.2's)"""
+    gp_alpha: float = 0.001
+    """GPOMDP learning rate (6.4.3 gives none: 6.2's)"""
+    divisions: int = 10
+    """barycentric cells per axis (6.2.3)"""
+    init_bound: float = 1.0
+    """initial policy parameters U(-b, b) ("randomly initialized", 6.4.2)"""
+    tests: int = 5
+    """independent step-2 tests (6.4.5), one batch"""
+    real_runs: int = 100
+    """long runs per test (fig. 51 shows the first 40, fig. 55 all)"""
+    altitude_up_run: int = 40
+    """run (0-based) from which the altitude is 1.2 m (6.4.6, fig. 55)"""
+    altitude_down_run: int = 70
+    """run from which the altitude is back at 0.8 m"""
+    real_max_steps: int = 1500
+    """cap of one long run (150 s)"""
+    compile: bool = True
+    """torch.compile step 1's batched transition (off in --quick)"""
+    checkpoint_every: int = 20_000
+    """batched steps between step-1 checkpoints"""
+    progress: bool = True
+    """tqdm progress bars"""
+
+
+QUICK = dict(runs=3, episodes=8, tests=2, real_runs=4, altitude_up_run=2, altitude_down_run=3, compile=False)
+THESIS = {"nac_sway": (-15.0, 1100.0), "nac_yaw": (-6.0, 1400.0), "gpomdp_sway": (-35.0, 2200.0),
+          "gpomdp_yaw": (-19.0, 600.0)}  # SPEC 6 / 6.4.4: final reward, episodes to reach it
+
+
+class SubPolicyLearners:
+    """Two runner learners, sway on (x_g, dx_g/dt) with ``reward_sway`` and yaw on (Theta,
+    dTheta/dt) with ``reward_yaw`` (6.4.2, 6.4.3), on the env's state vector; records each DoF's
+    return per episode (``curves[dof]`` ``[runs, episodes]``). One env per run."""
+
+    n_uniforms = 2
+
+    def __init__(self, sway, yaw, runs: int, episodes: int):
+        self.learners = {"sway": sway, "yaw": yaw}
+        self.episodes = episodes
+        self.returns = torch.zeros(runs, 2, dtype=torch.float64)
+        self._curves = torch.full((runs, 2, episodes + 1), float("nan"), dtype=torch.float64)
+        self.count = torch.zeros(runs, dtype=torch.long)
+
+    @property
+    def curves(self) -> dict[str, torch.Tensor]:
+        return {d: self._curves[:, i, :-1] for i, d in enumerate(DOFS)}
+
+    @staticmethod
+    def observations(state: torch.Tensor) -> dict[str, torch.Tensor]:
+        obs = CableTrackingEnv.observation(state)
+        return {"sway": obs[..., 2:], "yaw": obs[..., :2]}
+
+    def act(self, state, u):
+        obs = self.observations(state)
+        return torch.cat([self.learners[d].act(obs[d], u[..., i:i + 1]) for i, d in enumerate(DOFS)], -1)
+
+    def update(self, state, action, reward, next_state, terminated, done, active):
+        obs, nxt = self.observations(state), self.observations(next_state)
+        rewards = CableTrackingEnv.dof_rewards(next_state)
+        for i, d in enumerate(DOFS):
+            self.learners[d].update(obs[d], action[..., i:i + 1], rewards[i], nxt[d], terminated, done, active)
+        self.returns += torch.stack(rewards, -1)[:, 0].double()
+        ended = done[:, 0] & active
+        slot = torch.where(ended & (self.count < self.episodes), self.count, self.episodes)
+        self._curves[torch.arange(slot.numel()), :, slot] = self.returns
+        self.count += ended
+        self.returns.masked_fill_(done[:, :1], 0.0)
+
+    def state_dict(self) -> dict:
+        return {"learners": {d: l.state_dict() for d, l in self.learners.items()}, "returns": self.returns.clone(),
+                "curves": self._curves.clone(), "count": self.count.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        for d, l in self.learners.items():
+            l.load_state_dict(state["learners"][d])
+        self.returns, self._curves, self.count = (state[k].clone() for k in ("returns", "curves", "count"))
+
+
+def nac_learners(args: Args, runs: int, episodes: int, streams) -> SubPolicyLearners:
+    def one():
+        actor = LinearGaussian(2, 1, args.sigma2, batch_shape=(runs,), init_bound=args.init_bound, streams=streams)
+        return OnlineNAC(actor, QuadraticFeatures(2), lmbda=args.nac_lmbda, alpha=args.nac_alpha, gamma=args.gamma,
+                         beta=args.beta, epsilon=np.radians(args.epsilon_deg))
+    return SubPolicyLearners(one(), one(), runs, episodes)
+
+
+def gpomdp_learners(args: Args, runs: int, episodes: int, streams) -> SubPolicyLearners:
+    def one(dof):
+        mesh = sub_policy_mesh(dof, runs, args.divisions, args.init_bound, streams)
+        return OnlineGPOMDP(GaussianHead(mesh, args.sigma2), args.gp_lmbda, args.gp_alpha)
+    return SubPolicyLearners(one("sway"), one("yaw"), runs, episodes)
+
+
+def select_run(state, run: int, copies: int):
+    """A learner state dict with run ``run``'s slice copied into ``copies`` runs (every batched tensor)."""
+    if isinstance(state, dict):
+        return {k: select_run(v, run, copies) for k, v in state.items()}
+    if isinstance(state, torch.Tensor) and state.dim() >= 1:
+        return state[run].expand(copies, *state.shape[1:]).clone()
+    return state
+
+
+def step1(args: Args, out: Path):
+    """NAC and GPOMDP sub-policies in the simulator; returns the per-DoF curves and the NAC learner."""
+    task = RunnerTask(CableTrackingEnv(batch_size=(args.runs, 1), reward="continuous"))
+    curves, learners, walls = {}, {}, {}
+    for algo, make in (("nac", nac_learners), ("gpomdp", gpomdp_learners)):
+        learner = make(args, args.runs, args.episodes, init_streams(args.runs, args.seed))
+        runner = BatchedRunner(task, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
+                               metric="return", compile=args.compile)
+        t0 = time.perf_counter()
+        runner.run(checkpoint=out / "checkpoints" / f"step1_{algo}.pt", checkpoint_every=args.checkpoint_every,
+                   resume=args.resume, progress=f"step 1 {algo}" if args.progress else False)
+        walls[algo] = time.perf_counter() - t0
+        learners[algo] = learner
+        curves |= {f"{algo}_{d}": c.numpy() for d, c in learner.curves.items()}
+    return curves, learners["nac"], walls
+
+
+def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
+    """Step 2 and the altitude changes of 6.4.6: online NAC on ``tests`` "real" vehicles in long runs."""
+    n = args.tests
+    env = CableTrackingEnv(reward="continuous", long_run=True, long_run_max_steps=args.real_max_steps,
+                           reality_gap=RealityGap(seed=args.seed), batch_size=(n,), seed=args.seed)
+    learner = nac_learners(args, n, args.real_runs, None)
+    learner.load_state_dict({"learners": {d: select_run(nac_state["learners"][d], nac_state["best"], n) for d in DOFS},
+                             "returns": torch.zeros(n, 2, dtype=torch.float64),
+                             "curves": torch.full((n, 2, args.real_runs + 1), float("nan"), dtype=torch.float64),
+                             "count": torch.zeros(n, dtype=torch.long)})
+    streams = BatchedStreams((n, 1), 2 * args.seed + 7, block=1024)
+    traces = {d: [[] for _ in range(n)] for d in ("theta", "x_g", "run")}
+    td = env.reset()
+    altitude = torch.full((n,), 0.8)
+    while bool((learner.count < args.real_runs).any()):
+        count = learner.count.clone()
+        target = torch.where((count >= args.altitude_up_run) & (count < args.altitude_down_run), 1.2, 0.8)
+        if not torch.equal(target, altitude):
+            altitude = target
+            env.set_altitude(altitude)
+        state = td["state"][:, None]
+        action = learner.act(state, streams.uniform(2))
+        td["action"] = action[:, 0]
+        step, td = env.step_and_maybe_reset(td)
+        nxt = step["next"]
+        learner.update(state, action, nxt["reward"], nxt["state"][:, None], nxt["terminated"], nxt["done"],
+                       learner.count < args.real_runs)
+        obs = nxt["observation"]
+        for i in range(n):  # traces for figs. 47 - 50 (a Python loop on the recording side only)
+            traces["theta"][i].append(float(obs[i, 0]))
+            traces["x_g"][i].append(float(obs[i, 2]))
+            traces["run"][i].append(int(count[i]))
+    per_dof = {d: c.numpy() for d, c in learner.curves.items()}
+    return {"per_dof": per_dof, "total": per_dof["sway"] + per_dof["yaw"], "traces": traces,
+            "actor": {d: learner.learners[d].ops.policy for d in DOFS}}
+
+
+def layouts_test(args: Args, actors: dict) -> dict:
+    """Test 0's learned policy (mean actions) for one long run on each layout of fig. 52 (6.4.6)."""
+    results = {}
+    for name in LAYOUTS[1:]:
+        env = CableTrackingEnv(name, long_run=True, long_run_max_steps=args.real_max_steps, batch_size=(1,),
+                               seed=args.seed, start_heading_deg=0.0, start_fraction=0.0)
+        state = env.reset()["state"]
+        path, theta, x_g = [], [], []
+        with torch.no_grad():
+            for _ in range(args.real_max_steps):
+                obs = SubPolicyLearners.observations(state)
+                action = torch.cat([actors[d].mode(obs[d].expand(args.tests, -1))[:1] for d in DOFS], -1)
+                state, _, lost, ended = env.advance(state, action)
+                path.append(CableTrackingEnv.vehicle_state(state)["pose"][0, :2].tolist())
+                o = CableTrackingEnv.observation(state)[0]
+                theta.append(float(o[0]))
+                x_g.append(float(o[2]))
+                if bool(lost | ended):
+                    break
+        results[name] = {"path": path, "theta": theta, "x_g": x_g, "lost": bool(lost),
+                         "cable": env.layout.vertices_m.tolist()}
+    return results
+
+
+def figures(out: Path, step1_results: dict, real: dict, layouts: dict, args: Args) -> list[Path]:
+    sums = {k: r.summary for k, r in step1_results.items()}
+    figs = [plot_learning_curves(out / f"fig{45 + i}_{d}.png", {f"nac_{d}": sums[f"nac_{d}"], f"gpomdp_{d}": sums[f"gpomdp_{d}"]},
+                                 ylabel="reward per episode", title=f"{d} policy, NAC vs GPOMDP (cf. fig. {45 + i})")
+            for i, d in enumerate(DOFS)]
+
+    def save(fig, name):
+        fig.tight_layout()
+        path = io.save_figure(out / name, fig, dpi=110)
+        plt.close(fig)
+        figs.append(path)
+
+    t = real["traces"]
+    for key, num, label in (("theta", 47, "Theta [rad]"), ("x_g", 48, "x_g")):
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        for i in range(args.tests):
+            runs = np.array(t["run"][i])
+            ax.plot(np.arange((runs == 0).sum()) * 0.1, np.array(t[key][i])[runs == 0], lw=1, label=f"test {i}")
+        ax.set(xlabel="time [s]", ylabel=label, title=f"first run on the real vehicle (cf. fig. {num})")
+        ax.legend(fontsize=7)
+        save(fig, f"fig{num}_first_run_{key}.png")
+    for key, num, label in (("theta", 49, "Theta [rad]"), ("x_g", 50, "x_g")):
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        runs = np.array(t["run"][0])
+        first = min(args.real_runs, args.altitude_up_run)  # the runs before the altitude change
+        for r in sorted({0, first // 2, first - 1}):
+            sel = runs == r
+            ax.plot(np.arange(sel.sum()) * 0.1, np.array(t[key][0])[sel], lw=1, label=f"run {r + 1}")
+        ax.set(xlabel="time [s]", ylabel=label, title=f"test 0 over learning runs (cf. fig. {num})")
+        ax.legend(fontsize=7)
+        save(fig, f"fig{num}_runs_{key}.png")
+    for num, last in ((51, min(args.real_runs, args.altitude_up_run)), (55, args.real_runs)):
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        for i in range(args.tests):
+            ax.plot(np.arange(1, last + 1), real["total"][i, :last], lw=1, label=f"test {i}")
+        if num == 55:
+            for r in (args.altitude_up_run, args.altitude_down_run):
+                ax.axvline(r + 0.5, color="0.4", ls="--", lw=1)
+        ax.set(xlabel="run", ylabel="sway + yaw reward per run",
+               title="online learning on the real vehicle" + (" (altitude 0.8 -> 1.2 -> 0.8 m)" if num == 55 else "")
+               + f" (cf. fig. {num})")
+        ax.legend(fontsize=7)
+        save(fig, f"fig{num}_real_rewards.png")
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.8))
+    for name, res in layouts.items():
+        cable, path = np.array(res["cable"]), np.array(res["path"])
+        line, = axes[0].plot(cable[:, 1], cable[:, 0], lw=2, alpha=0.4)
+        axes[0].plot(path[:, 1], path[:, 0], lw=1, color=line.get_color(), label=name + (" (lost)" if res["lost"] else ""))
+        time_s = np.arange(len(res["theta"])) * 0.1
+        axes[1].plot(time_s, res["theta"], lw=1, label=name)
+        axes[2].plot(time_s, res["x_g"], lw=1, label=name)
+    axes[0].set(xlabel="east [m]", ylabel="north [m]", title="layouts and paths (cf. fig. 52)", aspect="equal")
+    axes[1].set(xlabel="time [s]", ylabel="Theta [rad]", title="cf. fig. 53")
+    axes[2].set(xlabel="time [s]", ylabel="x_g", title="cf. fig. 54")
+    axes[0].legend(fontsize=7)
+    save(fig, "fig52_54_layouts.png")
+    return figs
+
+
+def main(args: Args) -> dict:
+    if args.quick:
+        args = replace(args, **QUICK)
+    unknown = sorted(set(THESIS) - set(report.ALGOS))
+    if unknown:  # fail before hours of training, not at the summary
+        raise ValueError(f"results: auv_torchrl.training.report.ALGOS does not list {unknown} yet")
+    out = Path(args.out)
+    results, real, layouts, what = run(args, out)
+    figs = figures(out, results, real, layouts, args)
+    summary = write_results(out, recipe="two_step", seed=args.seed, results=results, references={},
+                            title="Two-step learning (thesis 6.4): simulation, then the real vehicle",
+                            what_was_run=what, figures=[str(f) for f in figs])
+    return summary
+
+
+def run(args: Args, out: Path):
+    """Step 1, step 2 with the altitude changes, and the layouts test; writes ``step2.json``."""
+    curves, nac, walls = step1(args, out)
+    results = {k: AlgoResult(c, "reward per episode", False, *THESIS[k],
+                             notes=f"{args.runs} runs x {args.episodes} episodes (thesis 100 x ~2000)")
+               for k, c in curves.items()}
+    finals = results["nac_sway"].curves[:, -max(1, args.episodes // 10):].sum(1) + \
+        results["nac_yaw"].curves[:, -max(1, args.episodes // 10):].sum(1)
+    best = int(np.nanargmax(finals))
+    nac_state = nac.state_dict() | {"best": best}
+    io.save_torch(out / "nac_step1.pt", nac_state)  # the learner that goes to the robot (6.4.1)
+    t0 = time.perf_counter()
+    real = real_learning(args, torch.load(out / "nac_step1.pt", weights_only=False), out)
+    layouts = layouts_test(args, real["actor"])
+    wall2 = time.perf_counter() - t0
+    io.write_json(out / "step2.json", {
+        "tests": args.tests, "runs": args.real_runs, "altitude_1_2_m_runs": [args.altitude_up_run, args.altitude_down_run],
+        "transferred_run": best,
+        "reward_per_run": {"total": real["total"].tolist(), **{d: v.tolist() for d, v in real["per_dof"].items()}},
+        "layouts": {k: {"steps": len(v["theta"]), "lost": v["lost"],
+                        "mean_abs_theta": float(np.mean(np.abs(v["theta"]))),
+                        "mean_abs_x_g": float(np.mean(np.abs(v["x_g"])))} for k, v in layouts.items()}})
+    what = (f"Step 1: {args.runs} runs x {args.episodes} episodes per algorithm in the simulator (continuous "
+            f"rewards of 6.4.2, straight 9 m cable, 0.8 m, dt 0.1 s): NAC {walls['nac']:.0f} s, GPOMDP "
+            f"{walls['gpomdp']:.0f} s. Step 2: run {best}'s NAC learner (best final sway + yaw return) copied into "
+            f"{args.tests} reality-gap vehicles, {args.real_runs} long runs each (altitude 1.2 m during runs "
+            f"{args.altitude_up_run + 1}-{args.altitude_down_run}), then test 0's policy on the four layouts of fig. "
+            f"52: {wall2:.0f} s. Per-run rewards of every test: step2.json. Seed {args.seed}.")
+    return results, real, layouts, what
+
+
+if __name__ == "__main__":
+    main(parse_args(Args))
