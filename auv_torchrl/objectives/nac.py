@@ -30,12 +30,13 @@ class LSTDQ(nn.Module):
     rho = ridge * |A|_F^2 / D (+ a float64 tiny), by Cholesky of A^T A + rho I in float64 (positive
     definite, condition number below ~D / ridge): finite for any finite A, singular ones included
     (tau = 0 when A = 0), and A^-1 b to within ~ridge when A is well conditioned. z, A, b, w_prev
-    are buffers (state_dict).
+    are buffers (state_dict), float64 by default (``dtype``): the solve is the precision-sensitive
+    step, and keeping the statistics in float64 spares a conversion per transition.
     """
 
     def __init__(self, n_critic: int, n_actor: int, batch_shape=(), lmbda: float = 0.8, gamma: float = 0.95,
                  beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10, lag: int = 1,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float64):
         super().__init__()
         self.n_critic, self.n_actor = int(n_critic), int(n_actor)
         self.batch_shape = torch.Size(batch_shape)
@@ -77,7 +78,7 @@ class LSTDQ(nn.Module):
 
     def solve(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(v ``[*B, n_critic]``, w ``[*B, n_actor]``) from the regularised solve of A [v, w] = b."""
-        A, b = self.A.double(), self.b.double()
+        A, b = self.A.to(torch.float64), self.b.to(torch.float64)
         D = A.shape[-1]
         rho = self.ridge * A.square().sum((-2, -1)) / D + torch.finfo(torch.float64).tiny
         normal = A.mT @ A + torch.eye(D, dtype=A.dtype, device=A.device) * rho[..., None, None]
@@ -119,8 +120,8 @@ class NACLoss(EpisodicLoss):
     and the steps add up. Diagnostics: ``w`` and ``v`` after the last transition, ``angle`` and
     ``stepped`` per transition. Traces restart after ``("next", "done")`` or at ``"is_init"``;
     ``("next", "terminated")`` (else ``done``) stops bootstrapping. The statistics live in the
-    state_dict (``lstdq.z``, ``lstdq.A``, ...): checkpoint, resume, or move the learner with its
-    critic to another env (6.4.4).
+    state_dict (``lstdq.z``, ``lstdq.A``, ..., float64): checkpoint, resume, or move the learner with
+    its critic to another env (6.4.4). ``w`` and ``v`` come out in float64.
 
     Args:
         actor: a ``PolicyActor`` or any actor with ``get_dist(td)``.
@@ -166,7 +167,7 @@ class NACLoss(EpisodicLoss):
         params, batch_shape = actor_parameters(actor)
         self._init_episodes(batch_shape)
         self.lstdq = LSTDQ(n_critic, n_per_run(params, batch_shape), batch_shape, lmbda, gamma, beta,
-                           epsilon, ridge, lag, dtype=params[0].dtype)
+                           epsilon, ridge, lag)
 
     def reset(self) -> None:
         """Forget the critic's statistics and the episode state (a fresh learner with the same actor)."""

@@ -161,7 +161,7 @@ def test_sgd_applies_theta_plus_alpha_w_when_stepped():
         out["loss_actor"].backward()
         opt.step()
         opt.zero_grad()
-        expected = K + alpha * (out["w"] * out["stepped"].unsqueeze(-1)).reshape(n, 1, 4)
+        expected = K + alpha * (out["w"] * out["stepped"].unsqueeze(-1)).reshape(n, 1, 4).to(K)
         torch.testing.assert_close(actor.policy.mean.K.detach(), expected)
     assert out["stepped"].shape == (n,) and 0 < int(loss(td[:, 0])["stepped"].sum()) <= n
 
