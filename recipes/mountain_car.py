@@ -14,7 +14,6 @@ end), for 1e6 episodes per run. ``report.md`` states exactly what ran.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -35,8 +34,8 @@ class Args:
 
     runs: int = 100
     """independent GPOMDP runs (the thesis's 100), one batch"""
-    episodes: int = 100_000
-    """GPOMDP episodes per run (the thesis converges after ~6e4)"""
+    episodes: int = 50_000
+    """GPOMDP episodes per run (the thesis converges after ~6e4; 5e4 fits ~35 min here)"""
     seed: int = 0
     """experiment seed: run r's streams come from (seed, r)"""
     out: str = "results/mountain_car"
@@ -73,6 +72,9 @@ class Args:
     """batched steps between checkpoints"""
     progress: bool = True
     """tqdm progress bars"""
+    algos: str = "gpomdp,qlearning"
+    """algorithms to run (comma-separated); run them in separate processes with the same --out,
+    then once more with all of them and --resume to write the joint report from the checkpoints"""
 
 
 QUICK = dict(runs=4, episodes=100, ql_runs=2, ql_envs=20, ql_episodes=1000, reference_starts=4000, vi_grid=101, compile=False)
@@ -93,47 +95,59 @@ def main(args: Args) -> dict:
                 references.mountain_car_optimal_steps(args.reference_starts, args.seed, vi_grid).mean}
 
     # GPOMDP (Algorithm 4, online) with the 2-10-3 softmax ANN, random initial weights per run
-    policy = SoftmaxHead(ANN(2, args.hidden, 3, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)))
-    gp = BatchedRunner(env, OnlineGPOMDP(policy, args.lmbda, args.alpha), runs=args.runs, episodes=args.episodes,
-                       seed=args.seed, metric="steps", compile=args.compile)
-    t0 = time.perf_counter()
-    gp_res = gp.run(checkpoint=out / "checkpoints" / "gpomdp.pt", checkpoint_every=args.checkpoint_every,
-                    resume=args.resume, progress="gpomdp" if args.progress else False)
-    gp_wall = time.perf_counter() - t0
+    def gpomdp():
+        policy = SoftmaxHead(ANN(2, args.hidden, 3, batch_shape=(args.runs,),
+                                 streams=init_streams(args.runs, args.seed)))
+        return BatchedRunner(env, OnlineGPOMDP(policy, args.lmbda, args.alpha), runs=args.runs,
+                             episodes=args.episodes, seed=args.seed, metric="steps", compile=args.compile)
 
     # tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run
-    ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), 3, args.ql_epsilon, args.ql_gamma, args.ql_alpha,
-                   batch_shape=(args.ql_runs,), streams=init_streams(args.ql_runs, args.seed, block=180 * 150 * 3))
-    qr = BatchedRunner(env, OnlineQLearning(ql), runs=args.ql_runs, envs=args.ql_envs, episodes=args.ql_episodes,
-                       seed=args.seed, metric="steps", block=128, compile=args.compile)
-    t0 = time.perf_counter()
-    ql_res = qr.run(checkpoint=out / "checkpoints" / "qlearning.pt", checkpoint_every=args.checkpoint_every,
-                    resume=args.resume, progress="qlearning" if args.progress else False)
-    ql_wall = time.perf_counter() - t0
+    def qlearning():
+        ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), 3, args.ql_epsilon, args.ql_gamma, args.ql_alpha,
+                       batch_shape=(args.ql_runs,), streams=init_streams(args.ql_runs, args.seed))
+        return BatchedRunner(env, OnlineQLearning(ql), runs=args.ql_runs, envs=args.ql_envs,
+                             episodes=args.ql_episodes, seed=args.seed, metric="steps", block=128,
+                             compile=args.compile)
 
-    results = {
-        "gpomdp": AlgoResult(gp_res.curves.numpy(), "steps to goal", True, *THESIS["gpomdp"],
-                             notes=f"{args.runs} runs (thesis 100) x {args.episodes} episodes"),
-        "qlearning": AlgoResult(ql_res.curves.numpy(), "steps to goal", True, *THESIS["qlearning"],
-                                notes=f"{args.ql_runs} runs (thesis 100), {args.ql_episodes:g} episodes per run "
-                                      f"(thesis ~1e7), {args.ql_envs} envs per run feeding one table"),
-    }
+    notes = {"gpomdp": f"{args.runs} runs (thesis 100) x {args.episodes} episodes",
+             "qlearning": f"{args.ql_runs} runs (thesis 100), {args.ql_episodes:g} episodes per run (thesis ~1e7), "
+                          f"{args.ql_envs} envs per run feeding one table"}
+    algos = [a.strip() for a in args.algos.split(",")]
+    unknown = set(algos) - set(THESIS)
+    if unknown:
+        raise ValueError(f"algos: unknown {sorted(unknown)}, expected some of {sorted(THESIS)}")
+    results, runs = {}, {}
+    for name in algos:
+        runner = {"gpomdp": gpomdp, "qlearning": qlearning}[name]()
+        res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
+                         resume=args.resume, progress=name if args.progress else False)
+        if not res.finished:
+            raise RuntimeError(f"{name}: stopped before every run had its episodes")
+        runs[name] = runner
+        results[name] = AlgoResult(res.curves.numpy(), "steps to goal", True, *THESIS[name], notes=notes[name])
+
     sums = {k: r.summary for k, r in results.items()}
-    figs = [plot_learning_curves(out / "fig28_qlearning.png", {"qlearning": sums["qlearning"]}, references=refs,
-                                 ylabel="steps to goal", title="QL, mountain car (cf. fig. 28)", logx=True),
-            plot_learning_curves(out / "fig30_gpomdp.png", {"gpomdp": sums["gpomdp"]}, references=refs,
-                                 ylabel="steps to goal", title="GPOMDP, mountain car (cf. fig. 30)"),
-            plot_learning_curves(out / "compare_qlearning_gpomdp.png", sums, references=refs,
-                                 ylabel="steps to goal", title="QL vs GPOMDP, mountain car (6.1.4)", logx=True)]
-    what = (f"Ran: GPOMDP (online Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}, 2-{args.hidden}-3 tanh ANN "
-            f"without biases, softmax eq. 6.3) for {args.runs} runs x {args.episodes} episodes in {gp_wall:.0f} s "
-            f"({gp_res.steps} batched steps); QL (Algorithm 2, 180 x 150 grid, epsilon {args.ql_epsilon}, gamma "
-            f"{args.ql_gamma}, alpha {args.ql_alpha}, U(0,1) initial table) for {args.ql_runs} runs x "
-            f"{args.ql_episodes} episodes, {args.ql_envs} envs per run adding their updates to the run's table, in "
-            f"{ql_wall:.0f} s ({ql_res.steps} batched steps). With several envs per run, episodes are numbered in the "
-            f"order they end, so the first ~{args.ql_envs} slots favour short episodes. Seed {args.seed}. "
-            f"Starts uniform over the state box, 200-step cap (SPEC 2.1). Wall times include a resumed run's "
-            f"remainder only.")
+    figs = []
+    if "qlearning" in sums:
+        figs.append(plot_learning_curves(out / "fig28_qlearning.png", {"qlearning": sums["qlearning"]},
+                                         references=refs, ylabel="steps to goal", logx=True,
+                                         title="QL, mountain car (cf. fig. 28)"))
+    if "gpomdp" in sums:
+        figs.append(plot_learning_curves(out / "fig30_gpomdp.png", {"gpomdp": sums["gpomdp"]}, references=refs,
+                                         ylabel="steps to goal", title="GPOMDP, mountain car (cf. fig. 30)"))
+    if len(sums) > 1:
+        figs.append(plot_learning_curves(out / "compare_qlearning_gpomdp.png", sums, references=refs,
+                                         ylabel="steps to goal", title="QL vs GPOMDP, mountain car (6.1.4)",
+                                         logx=True))
+    ran = {"gpomdp": (f"GPOMDP (online Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}, 2-{args.hidden}-3 tanh "
+                      f"ANN without biases, softmax eq. 6.3) for {args.runs} runs x {args.episodes} episodes"),
+           "qlearning": (f"QL (Algorithm 2, 180 x 150 grid, epsilon {args.ql_epsilon}, gamma {args.ql_gamma}, alpha "
+                         f"{args.ql_alpha}, U(0,1) initial table) for {args.ql_runs} runs x {args.ql_episodes} "
+                         f"episodes, {args.ql_envs} envs per run adding their updates to the run's table; with "
+                         f"several envs per run, episodes are numbered in the order they end, so the first "
+                         f"~{args.ql_envs} slots favour short episodes")}
+    what = ("Ran: " + "; ".join(f"{ran[k]}, {r.wall_s:.0f} s, {r.step_count} batched steps" for k, r in runs.items())
+            + f". Seed {args.seed}. Starts uniform over the state box, 200-step cap (SPEC 2.1).")
     summary = write_results(out, recipe="mountain_car", seed=args.seed, results=results, references=refs,
                             title="Mountain car (thesis 6.1): QL vs GPOMDP", what_was_run=what,
                             optimum=("near-optimal", list(refs.values())[-1]), figures=[str(f) for f in figs])

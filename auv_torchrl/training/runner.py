@@ -20,6 +20,7 @@ every run whose ``active[runs]`` flag is set; ``done`` ends the transition's epi
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -110,6 +111,7 @@ class BatchedRunner:
         # a spare last column takes the writes of envs whose episode did not end (no sync needed)
         self._curves = torch.full((runs, episodes + 1), float("nan"), dtype=torch.float64)
         self.step_count = 0
+        self.wall_s = 0.0  # time spent stepping, summed over resumed sessions
         self._u = None
         self._rows = torch.arange(runs)[:, None].expand(shape)
         if compile:
@@ -123,7 +125,7 @@ class BatchedRunner:
     def _state(self) -> dict:
         return {"learner": self.learner.state_dict(), "streams": self.streams.state_dict(),
                 "obs": self.obs, "ep_len": self.ep_len, "ep_ret": self.ep_ret, "ep_count": self.ep_count,
-                "curves": self._curves, "step_count": self.step_count, "u": self._u,
+                "curves": self._curves, "step_count": self.step_count, "u": self._u, "wall_s": self.wall_s,
                 "config": self._config()}
 
     def _config(self) -> dict:
@@ -144,7 +146,7 @@ class BatchedRunner:
         for k in ("obs", "ep_len", "ep_ret", "ep_count"):
             setattr(self, k, state[k].clone())
         self._curves = state["curves"].clone()
-        self.step_count, self._u = state["step_count"], state["u"]
+        self.step_count, self._u, self.wall_s = state["step_count"], state["u"], state["wall_s"]
 
     def _step(self) -> None:
         """One transition of every env: act, learn, record the episodes that end, restart them.
@@ -189,6 +191,7 @@ class BatchedRunner:
         bar = tqdm(total=self.runs * self.episodes, initial=int(self.ep_count.sum()), disable=not progress,
                    desc=progress if isinstance(progress, str) else None, unit="ep", mininterval=1.0)
         remaining = bool((self.ep_count < self.episodes).any())
+        t0 = time.perf_counter() - self.wall_s
         try:
             while remaining and (until_step is None or self.step_count < until_step):
                 self._step()
@@ -196,9 +199,11 @@ class BatchedRunner:
                     remaining = bool((self.ep_count < self.episodes).any())
                     bar.update(int(self.ep_count.sum()) - bar.n)
                 if checkpoint is not None and self.step_count % checkpoint_every == 0:
+                    self.wall_s = time.perf_counter() - t0
                     self.save(checkpoint)
         finally:
             bar.close()
+            self.wall_s = time.perf_counter() - t0
         if checkpoint is not None:
             self.save(checkpoint)
         return RunResult(self.curves.clone(), self.step_count, not bool((self.ep_count < self.episodes).any()))
