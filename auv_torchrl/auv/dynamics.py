@@ -68,36 +68,50 @@ def coriolis_matrix(velocity: torch.Tensor, p) -> torch.Tensor:
     return torch.stack(rows, -2)
 
 
-def coriolis_rows(vel, p, rel=None) -> list[torch.Tensor]:
-    """C_RB(v) v + C_A(v_r) v_r (eq. 4.16) in row form; ``rel`` = v_r rows (default v).
+def constants(p, batch_ndim: int) -> dict:
+    """The parameter combinations the step path needs, computed once per rollout rather than in
+    every RK4 stage: rows (per-DoF tensors broadcasting against a state row of ``batch_ndim``
+    dims) and component-major columns [6, ...]."""
+    def col(x):
+        x = x.movedim(-1, 0)
+        return x.reshape(*x.shape, *([1] * (1 + batch_ndim - x.dim())))
+
+    g = p["gravity_mps2"]
+    buoy = p["buoyancy_kg"] * g
+    added = p["added_mass"].unbind(-1)
+    inertia = p["inertia_kg_m2"].unbind(-1)
+    xb, yb, zb = p["center_of_buoyancy_m"].unbind(-1)
+    return {"m": p["mass_kg"], "added": added, "rot": tuple(i + a for i, a in zip(inertia, added[3:])),
+            "net": p["mass_kg"] * g - buoy, "bx": buoy * xb, "by": buoy * yb, "bz": buoy * zb,
+            "lin": col(p["linear_damping"]), "quad": col(p["quadratic_damping"]), "tau_p": col(p["tau_p"]),
+            "inv_mass": col(1.0 / mass_diag(p))}
+
+
+def coriolis_rows(vel, c, rel=None) -> list[torch.Tensor]:
+    """C_RB(v) v + C_A(v_r) v_r (eq. 4.16) in row form; ``rel`` = v_r rows (default v); ``c``
+    from ``constants``.
 
     With diagonal M: (omega x (m nu_1 + A_1 nu_1r), omega x ((I + A_2) omega) + nu_1r x A_1 nu_1r).
     """
     u, v, w, pr, q, r = vel
     ur, vr, wr = (u, v, w) if rel is None else rel[:3]
-    m = p["mass_kg"]
-    xa, ya, za, ka, ma, na = p["added_mass"].unbind(-1)
-    ixx, iyy, izz = p["inertia_kg_m2"].unbind(-1)
+    m = c["m"]
+    xa, ya, za = c["added"][:3]
     ax, ay, az = xa * ur, ya * vr, za * wr                   # A_1 nu_1r
     lx, ly, lz = m * u + ax, m * v + ay, m * w + az          # m nu_1 + A_1 nu_1r
-    jx, jy, jz = (ixx + ka) * pr, (iyy + ma) * q, (izz + na) * r
+    jx, jy, jz = c["rot"][0] * pr, c["rot"][1] * q, c["rot"][2] * r
     return [q * lz - r * ly, r * lx - pr * lz, pr * ly - q * lx,
             q * jz - r * jy + vr * az - wr * ay,
             r * jx - pr * jz + wr * ax - ur * az,
             pr * jy - q * jx + ur * ay - vr * ax]
 
 
-def restoring_rows(trig, p) -> list[torch.Tensor]:
+def restoring_rows(trig, c) -> list[torch.Tensor]:
     """G(eta) of eq. 4.7 (4.8 when neutrally buoyant), CG at the body origin, row form."""
     sphi, cphi, sth, cth = trig[:4]
-    g = p["gravity_mps2"]
-    weight, buoy = p["mass_kg"] * g, p["buoyancy_kg"] * g
-    xb, yb, zb = p["center_of_buoyancy_m"].unbind(-1)
-    net = weight - buoy
-    return [-net * sth, net * cth * sphi, net * cth * cphi,
-            buoy * (zb * cth * sphi - yb * cth * cphi),
-            buoy * (xb * cth * cphi + zb * sth),
-            buoy * (-xb * cth * sphi - yb * sth)]
+    cs, cc = cth * sphi, cth * cphi
+    net, bx, by, bz = c["net"], c["bx"], c["by"], c["bz"]
+    return [-net * sth, net * cs, net * cc, bz * cs - by * cc, bx * cc + bz * sth, -bx * cs - by * sth]
 
 
 def kinematics_rows(vel, trig) -> list[torch.Tensor]:
@@ -127,55 +141,55 @@ def as_column(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return x.reshape(*x.shape, *([1] * (like.dim() - x.dim())))
 
 
-def damping_cm(vel: torch.Tensor, p) -> torch.Tensor:
+def damping_cm(vel: torch.Tensor, c) -> torch.Tensor:
     """D(v) v with the diagonal D of eq. 4.11, component-major [6, ...]."""
-    return (as_column(p["linear_damping"], vel) + as_column(p["quadratic_damping"], vel) * vel.abs()) * vel
+    return (c["lin"] + c["quad"] * vel.abs()) * vel
 
 
-def derivative_cm(vel: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, p, current_world=None):
-    """(v_dot, eta_dot) of eq. 4.1 and the kinematics for component-major [6, ...] blocks:
-    v_dot = M^-1 (tau + G(eta) + tau_p - C(v) v - D(v_r) v_r)."""
+def derivative_cm(vel: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, c, current_world=None):
+    """(v_dot, eta_dot) of eq. 4.1 and the kinematics for component-major [6, ...] blocks, ``c``
+    from ``constants``: v_dot = M^-1 (tau + G(eta) + tau_p - C(v) v - D(v_r) v_r)."""
     vrows = vel.unbind(0)
     trig = _trig(pose.unbind(0))
-    g = torch.stack(restoring_rows(trig, p), 0)
+    g = torch.stack(restoring_rows(trig, c), 0)
     if current_world is None:
-        rel, c = vel, torch.stack(coriolis_rows(vrows, p), 0)
+        rel, cor = vel, torch.stack(coriolis_rows(vrows, c), 0)
     else:
         vc = _world_to_body(current_world.unbind(-1), trig)
         rrows = [vrows[0] - vc[0], vrows[1] - vc[1], vrows[2] - vc[2], *vrows[3:]]
         rel = torch.stack(rrows, 0)
-        c = coriolis_rows(vrows, p, rrows)
+        cor = coriolis_rows(vrows, c, rrows)
         # M_A acts on v_r_dot = v_dot + omega x vc (vc is constant in the world frame)
         pr, q, r = vrows[3:]
-        xa, ya, za = p["added_mass"].unbind(-1)[:3]
-        c[0] = c[0] + xa * (q * vc[2] - r * vc[1])
-        c[1] = c[1] + ya * (r * vc[0] - pr * vc[2])
-        c[2] = c[2] + za * (pr * vc[1] - q * vc[0])
-        c = torch.stack(c, 0)
-    force = tau + g + as_column(p["tau_p"], vel) - c - damping_cm(rel, p)
-    return force / as_column(mass_diag(p), vel), torch.stack(kinematics_rows(vrows, trig), 0)
+        xa, ya, za = c["added"][:3]
+        cor[0] = cor[0] + xa * (q * vc[2] - r * vc[1])
+        cor[1] = cor[1] + ya * (r * vc[0] - pr * vc[2])
+        cor[2] = cor[2] + za * (pr * vc[1] - q * vc[0])
+        cor = torch.stack(cor, 0)
+    force = tau + g + c["tau_p"] - cor - damping_cm(rel, c)
+    return force * c["inv_mass"], torch.stack(kinematics_rows(vrows, trig), 0)
 
 
-def state_derivative(y: torch.Tensor, tau: torch.Tensor, p, current_world=None) -> torch.Tensor:
+def state_derivative(y: torch.Tensor, tau: torch.Tensor, c, current_world=None) -> torch.Tensor:
     """y_dot for the component-major state y = (v, eta) [12, ...] under forces tau [6, ...]."""
-    vdot, etadot = derivative_cm(y[:6], y[6:], tau, p, current_world)
+    vdot, etadot = derivative_cm(y[:6], y[6:], tau, c, current_world)
     return torch.cat([vdot, etadot], 0)
 
 
 def coriolis_force(velocity: torch.Tensor, p, relative: torch.Tensor | None = None) -> torch.Tensor:
     """C_RB(v) v + C_A(v_r) v_r (eq. 4.16), shape [..., 6]."""
     rel = None if relative is None else relative.unbind(-1)
-    return torch.stack(coriolis_rows(velocity.unbind(-1), p, rel), -1)
+    return torch.stack(coriolis_rows(velocity.unbind(-1), constants(p, velocity.dim() - 1), rel), -1)
 
 
 def damping_force(velocity: torch.Tensor, p) -> torch.Tensor:
     """D(v) v (eq. 4.11), shape [..., 6]."""
-    return damping_cm(velocity.movedim(-1, 0), p).movedim(0, -1)
+    return damping_cm(velocity.movedim(-1, 0), constants(p, velocity.dim() - 1)).movedim(0, -1)
 
 
 def restoring_force(pose: torch.Tensor, p) -> torch.Tensor:
     """G(eta) (eq. 4.7 / 4.8), shape [..., 6]."""
-    return torch.stack(restoring_rows(_trig(pose.unbind(-1)), p), -1)
+    return torch.stack(restoring_rows(_trig(pose.unbind(-1)), constants(p, pose.dim() - 1)), -1)
 
 
 def kinematics(velocity: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
@@ -186,7 +200,8 @@ def kinematics(velocity: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
 def acceleration(velocity: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, p,
                  current_world: torch.Tensor | None = None) -> torch.Tensor:
     """v_dot of eq. 4.1, shape [..., 6]."""
-    vdot, _ = derivative_cm(velocity.movedim(-1, 0), pose.movedim(-1, 0), tau.movedim(-1, 0), p, current_world)
+    c = constants(p, velocity.dim() - 1)
+    vdot, _ = derivative_cm(velocity.movedim(-1, 0), pose.movedim(-1, 0), tau.movedim(-1, 0), c, current_world)
     return vdot.movedim(0, -1)
 
 

@@ -10,11 +10,12 @@ import torch
 
 def rk4_step(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, dt_s: float) -> torch.Tensor:
     """One RK4 step of y' = f(y) over ``dt_s`` (inputs held constant over the step)."""
+    # torch.add(..., alpha=) fuses the scaling into the addition (fewer passes over the batch)
     k1 = f(y)
-    k2 = f(y + 0.5 * dt_s * k1)
-    k3 = f(y + 0.5 * dt_s * k2)
-    k4 = f(y + dt_s * k3)
-    return y + (dt_s / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    k2 = f(torch.add(y, k1, alpha=0.5 * dt_s))
+    k3 = f(torch.add(y, k2, alpha=0.5 * dt_s))
+    k4 = f(torch.add(y, k3, alpha=dt_s))
+    return torch.add(y, torch.add(torch.add(k1, k4), torch.add(k2, k3), alpha=2.0), alpha=dt_s / 6.0)
 
 
 def substeps(dt_s: float, max_dt_s: float) -> int:

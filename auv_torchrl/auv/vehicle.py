@@ -37,13 +37,14 @@ def _check(name: str, x: torch.Tensor, last: int = 6) -> None:
         raise ValueError(f"{name}: contains NaN or inf")
 
 
-def integrate_cm(p, y: torch.Tensor, tau: torch.Tensor, dt_s: float, n_sub: int = 1,
+def integrate_cm(c, y: torch.Tensor, tau: torch.Tensor, dt_s: float, n_sub: int = 1,
                  current_world: torch.Tensor | None = None) -> torch.Tensor:
     """``n_sub`` RK4 steps over ``dt_s`` of the component-major state y = (v, eta) [12, ...]
-    under body forces tau [6, ...] held constant (zero-order hold)."""
+    under body forces tau [6, ...] held constant (zero-order hold); ``c`` is
+    ``dynamics.constants(params, y.dim() - 1)``."""
     h = dt_s / n_sub
     for _ in range(n_sub):
-        y = rk4_step(lambda y_: dynamics.state_derivative(y_, tau, p, current_world), y, h)
+        y = rk4_step(lambda y_: dynamics.state_derivative(y_, tau, c, current_world), y, h)
     return y
 
 
@@ -57,9 +58,10 @@ def rollout_body_forces(p, velocity: torch.Tensor, pose: torch.Tensor, tau: torc
     """
     # component-major [12, ...] state and [T, 6, ...] forces: every op on contiguous rows
     y = torch.cat([velocity, pose], -1).movedim(-1, 0).contiguous()
+    c = dynamics.constants(p, y.dim() - 1)
     ys = [y]
     for tau_k in tau.movedim(-2, 0).movedim(-1, 1).contiguous():
-        y = integrate_cm(p, y, tau_k, dt_s, n_sub, current_world)
+        y = integrate_cm(c, y, tau_k, dt_s, n_sub, current_world)
         ys.append(y)
     traj = torch.stack(ys, 0).movedim(0, -1).movedim(0, -1)   # [..., T + 1, 12]
     return traj[..., :6], traj[..., 6:]
@@ -137,7 +139,8 @@ class AUV(nn.Module):
         tau_d, integral = self.controller(cm(setpoints), velocity, cm(state["pid_integral"]),
                                           cm(state["pid_prev_velocity"]), dt_s)
         tau = self.thrusters(tau_d, velocity)
-        y = integrate_cm(self.params.as_dict(), torch.cat([velocity, cm(state["pose"])], 0), tau, dt_s,
+        y = torch.cat([velocity, cm(state["pose"])], 0)
+        y = integrate_cm(dynamics.constants(self.params.as_dict(), y.dim() - 1), y, tau, dt_s,
                          substeps(dt_s, self.max_integration_dt_s), self.current_world_mps)
         return TensorDict({"velocity": y[:6].T, "pose": y[6:].T, "pid_integral": integral.T,
                            "pid_prev_velocity": velocity.T, "tau": tau.T}, batch_size=state.batch_size)
