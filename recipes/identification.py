@@ -11,6 +11,8 @@ pipeline of 4.4 (validation, FIR + Savitzky-Golay filtering, delay check, integr
 (backpropagation through the coupled model, started from the LS estimate) gives a second
 estimate, per trial and pooled. Held-out 80 s trials are re-simulated open loop from the logged
 force (figs. 17 - 19) and the position drift after 80 s is reported beside the thesis's < 30 cm.
+The trials pass through the CSV log format (``DIR/logs``) before identification, as real logs
+would (``auv_torchrl.identification.logs`` documents the columns).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import torch  # noqa: E402
 
 from auv_torchrl.auv import DOFS, VehicleParams, rollout_body_forces  # noqa: E402
 from auv_torchrl.identification import (aggregate, filter_trial, gradient_fit, identify,  # noqa: E402
-                                        synthesize_trials)
+                                        read_trial_csv, synthesize_trials, write_trial_csv)
 from auv_torchrl.training.cli import parse_args  # noqa: E402
 from auv_torchrl.training.io import save_figure, write_json, write_text  # noqa: E402
 
@@ -40,7 +42,7 @@ class Args:
     seed: int = 0
     """experiment seed: trial i of a DoF draws from (seed, i)"""
     out: str = "results/identification"
-    """output folder: summary.json, report.md, PNG figures"""
+    """output folder: summary.json, report.md, PNG figures, logs/ (the trials as CSV logs)"""
     quick: bool = False
     """small preset that ends well under a minute"""
     trials: int = 10
@@ -147,6 +149,8 @@ def main(args: Args) -> dict:
                                     umbilical_trials=(args.trials - 1,))
         heldout[dof] = synthesize_trials(dof, 1, seed, duration_s=args.heldout_s, dt_s=args.dt_s, first=1000,
                                          name_prefix=f"{dof}_heldout")[0]
+    # through the CSV log format, as a user's own logs would come in (DIR/logs/*.csv)
+    trials = [read_trial_csv(write_trial_csv(out / "logs" / f"{t.name}.csv", t)) for t in trials]
     res = identify(trials, truth)
     ls_params = res.params(truth)
     per_trial = gradient_fit(res.filtered, res.segments, ls_params, horizon_s=args.gd_horizon_s,

@@ -127,14 +127,15 @@ class AUV(nn.Module):
         """One control period: velocity PIDs -> allocation -> thrusters -> RK4; returns the new state.
 
         ``setpoints`` [N, 6] are body velocity set-points (u, v, w, p, q, r); roll and pitch
-        entries are ignored by the default (zero-gain) PIDs. The returned tensors are [N, 6]
-        views of component-major memory (the fast layout; ``.T`` of them is contiguous).
+        entries are ignored by the default (zero-gain) PIDs. Any batch shape works ([N] or
+        [B1, B2], with parameters of the same leading dims). The returned tensors are [N, 6]
+        views of component-major memory (the fast layout, so the next step needs no copy).
         """
         _check("setpoints", setpoints)
         missing = [k for k in STATE_KEYS if k not in state.keys()]
         if missing:
             raise ValueError(f"state: missing key(s) {missing}; expected {STATE_KEYS}")
-        cm = lambda x: x.T.contiguous()
+        cm = lambda x: x.movedim(-1, 0).contiguous()
         velocity = cm(state["velocity"])
         tau_d, integral = self.controller(cm(setpoints), velocity, cm(state["pid_integral"]),
                                           cm(state["pid_prev_velocity"]), dt_s)
@@ -142,8 +143,9 @@ class AUV(nn.Module):
         y = torch.cat([velocity, cm(state["pose"])], 0)
         y = integrate_cm(dynamics.constants(self.params.as_dict(), y.dim() - 1), y, tau, dt_s,
                          substeps(dt_s, self.max_integration_dt_s), self.current_world_mps)
-        return TensorDict({"velocity": y[:6].T, "pose": y[6:].T, "pid_integral": integral.T,
-                           "pid_prev_velocity": velocity.T, "tau": tau.T}, batch_size=state.batch_size)
+        back = lambda x: x.movedim(0, -1)
+        return TensorDict({"velocity": back(y[:6]), "pose": back(y[6:]), "pid_integral": back(integral),
+                           "pid_prev_velocity": back(velocity), "tau": back(tau)}, batch_size=state.batch_size)
 
     def simulate(self, setpoints: torch.Tensor, dt_s: float, state: TensorDict | None = None) -> TensorDict:
         """Closed-loop run from set-point sequences [N, T, 6]; returns velocity and pose

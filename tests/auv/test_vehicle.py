@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from auv_torchrl.auv import AUV, STATE_KEYS, VehicleParams
 
@@ -67,3 +68,21 @@ def test_bad_parameters_raise():
         VehicleParams.ictineu().replace(added_mass=torch.full((6,), -100.0))
     with pytest.raises(ValueError, match="linear_damping: expected shape"):
         VehicleParams.ictineu().replace(linear_damping=torch.zeros(5))
+
+
+def test_two_dimensional_batches_with_per_vehicle_parameters():
+    base = VehicleParams.ictineu(dtype=F64)
+    scale = torch.ones(2, 3, 6, dtype=F64)
+    scale[1, 2] = 1.3
+    params = base.replace(linear_damping=base.linear_damping.detach() * scale)
+    auv2d = AUV(params, dtype=F64)
+    state = TensorDict({k: v.reshape(2, 3, 6) for k, v in AUV(dtype=F64).initial_state(6).items()}, batch_size=[2, 3])
+    sp = torch.tensor([0.3, 0.1, 0, 0, 0, 0.1], dtype=F64).expand(2, 3, 6)
+    one = AUV(base.scaled(linear_damping=1.3), dtype=F64)
+    s1 = one.initial_state(1)
+    with torch.no_grad():
+        for _ in range(20):
+            state = auv2d.step(state, sp, 0.1)
+            s1 = one.step(s1, sp[0, :1], 0.1)
+    torch.testing.assert_close(state["pose"][1, 2], s1["pose"][0])
+    assert not torch.allclose(state["pose"][0, 0], s1["pose"][0])
