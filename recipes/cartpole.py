@@ -8,9 +8,11 @@ NAC's critic is the 11 quadratic features (6.3.3). Metric: return per episode (h
 Figures like 40 (GPOMDP), 41 (NAC) and 42 (both), with the discrete-LQR optimum of the same env
 and start law (``auv_torchrl.envs.references``).
 
-Initial K (the thesis: "randomly initialized", law not given): each component drawn per run
-U(-k0, k0) with k0 = 1 (``--k0``), a near-zero gain under which the pole falls within ~40 steps,
-far from the LQR gain K* ~ [9.5, 15.5, -96.2, -25.6]: the learner has to find a stabilising K.
+Initial K (the thesis: "randomly initialized", law not given): per run and component a random
+fraction of the LQR gain, K_i = K*_i u_i with u_i ~ U(0, k0), k0 = 1 (``--k0``), K* ~ [9.5, 15.5,
+-96.2, -25.6]. Signs are right, magnitudes random: under most draws the pole falls within the
+episode, a few start near-stabilising. (K_i ~ U(-1, 1) was tried first: near-zero gains from which
+neither learner improved much within 1000 episodes at the thesis's settings.)
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+
+import torch
 
 from auv_torchrl.envs import references
 from auv_torchrl.envs.cartpole import CartPoleEnv
@@ -50,7 +54,7 @@ class Args:
     sigma2: float = 0.1
     """policy variance (6.3.2)"""
     k0: float = 1.0
-    """initial K: each component U(-k0, k0) per run"""
+    """initial K: each component K*_i u_i, u_i ~ U(0, k0) per run (K* the LQR gain)"""
     gpomdp_lmbda: float = 0.9
     """GPOMDP eligibility decay (6.3.2)"""
     gpomdp_alpha: float = 0.01
@@ -87,9 +91,13 @@ def main(args: Args) -> dict:
     lqr = references.cartpole_lqr_return(args.reference_starts, args.seed).mean
     refs = {"LQR optimum": lqr}
 
+    k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
+
     def policy():  # the same initial K per run for both algorithms
-        return LinearGaussian(4, 1, sigma2=args.sigma2, batch_shape=(args.runs,), init_bound=args.k0,
-                              streams=init_streams(args.runs, args.seed))
+        pol = LinearGaussian(4, 1, sigma2=args.sigma2, batch_shape=(args.runs,))
+        with torch.no_grad():
+            pol.mean.K.copy_(k_lqr * args.k0 * init_streams(args.runs, args.seed).uniform(1, 4))
+        return pol
 
     learners = {
         "gpomdp": OnlineGPOMDP(policy(), args.gpomdp_lmbda, args.gpomdp_alpha),
@@ -114,7 +122,7 @@ def main(args: Args) -> dict:
             plot_learning_curves(out / "fig42_compare.png", sums, references=refs,
                                  ylabel="return per episode", title="NAC vs GPOMDP, cart-pole (cf. fig. 42)")]
     what = (f"Ran: {args.runs} runs x {args.episodes} episodes per algorithm, one batch each, seed {args.seed}; "
-            f"linear Gaussian N(a | Kx, {args.sigma2}) with K_i ~ U(-{args.k0}, {args.k0}) per run (the same initial "
+            f"linear Gaussian N(a | Kx, {args.sigma2}) with K_i = K*_i U(0, {args.k0}) per run (the same initial "
             f"K for both algorithms); GPOMDP online (lambda {args.gpomdp_lmbda}, "
             f"alpha {args.gpomdp_alpha}) in {walls['gpomdp'][0]:.0f} s ({walls['gpomdp'][1]} batched steps); NAC with "
             f"LSTD-Q(lambda) (lambda {args.nac_lmbda}, alpha {args.nac_alpha}, gamma {args.nac_gamma}, beta "

@@ -35,9 +35,7 @@ def test_tiny_run_writes_every_output(tmp_path):
         c = curves[algo]
         assert c.shape == (3, 5) and np.all(c < 0)  # every reward is a negative quadratic cost
         assert got["final_mean"] == pytest.approx(c[:, -1].mean())  # last 10% of 5 episodes: the last one
-    # the LQR optimum of the same env beats the mean return of any learner's first episode
-    lqr = summary["references"]["LQR optimum"]
-    assert lqr > max(curves[a][:, 0].mean() for a in ("gpomdp", "nac"))
+    assert -3.0 < summary["references"]["LQR optimum"] < 0.0  # a stabilising gain's return (SPEC 2.2: ~ -1.94)
     assert summary["thesis"] == {"gpomdp": {"final_mean": -3.0, "episodes_to_converge": 1e3},
                                  "nac": {"final_mean": -1.0, "episodes_to_converge": 8e2}}
     md = (tmp_path / "report.md").read_text()

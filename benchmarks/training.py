@@ -1,0 +1,107 @@
+"""Training throughput of the batched online learners, and the wall time of the recipes.
+
+    python benchmarks/training.py                    # run-steps/s at N = 1, 10, 100, 1000 runs
+    python benchmarks/training.py --recipes          # also time each recipe's full preset (long)
+
+A run-step is one transition of one run (act, env step, learner update, episode bookkeeping);
+N runs step together as one batch, so run-steps/s = N x batched steps/s. Printed as a table and
+written to ``benchmarks/results/training.json``. One thread (``OMP_NUM_THREADS=1``); the machine
+may be shared, so the best of ``--repeats`` timings is kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from auv_torchrl.envs.cartpole import CartPoleEnv
+from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
+from auv_torchrl.modules import ANN, LinearGaussian, QuadraticFeatures, SoftmaxHead
+from auv_torchrl.training.io import write_json
+from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC, OnlineQLearning
+from auv_torchrl.training.runner import BatchedRunner, init_streams
+from auv_torchrl.training.tasks import RowwiseCartPole
+from auv_torchrl.value import QLearning
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _runner(case: str, n: int, compile: bool) -> BatchedRunner:
+    streams = init_streams(n, 0)
+    if case == "gpomdp/mountain_car":
+        learner = OnlineGPOMDP(SoftmaxHead(ANN(2, 10, 3, batch_shape=(n,), streams=streams)), 0.98, 0.1)
+        return BatchedRunner(MountainCarEnv(), learner, runs=n, episodes=10_000, compile=compile)
+    if case == "qlearning/mountain_car":
+        ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), batch_shape=(n,), streams=streams)
+        return BatchedRunner(MountainCarEnv(), OnlineQLearning(ql), runs=n, episodes=10_000, compile=compile)
+    policy = LinearGaussian(4, 1, batch_shape=(n,), streams=streams)
+    learner = (OnlineGPOMDP(policy, 0.9, 0.01) if case == "gpomdp/cartpole" else
+               OnlineNAC(policy, QuadraticFeatures(4), lmbda=0.8, alpha=0.01, gamma=0.95, beta=0.9,
+                         epsilon=math.pi / 180))
+    return BatchedRunner(RowwiseCartPole(CartPoleEnv()), learner, runs=n, episodes=10_000, metric="return",
+                         compile=compile)
+
+
+def throughput(case: str, n: int, steps: int, repeats: int, compile: bool = False) -> float:
+    """Best run-steps per second over ``repeats`` timings of ``steps`` batched steps."""
+    runner = _runner(case, n, compile)
+    runner.run(until_step=runner.block)  # warm-up (and compilation)
+    best = math.inf
+    for _ in range(repeats):
+        start, t0 = runner.step_count, time.perf_counter()
+        runner.run(until_step=start + steps)
+        best = min(best, time.perf_counter() - t0)
+    return n * steps / best
+
+
+def recipe_wall_time(name: str, out: Path) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, str(ROOT / "recipes" / f"{name}.py"), "--out", str(out), "--no-progress"],
+                   check=True)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, nargs="+", default=[1, 10, 100, 1000])
+    ap.add_argument("--steps", type=int, default=512, help="batched steps per timing")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--compile", action="store_true", help="also time the torch.compile'd transition")
+    ap.add_argument("--recipes", action="store_true", help="time each recipe's full preset (tens of minutes)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "training.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    cases = ["gpomdp/mountain_car", "gpomdp/cartpole", "nac/cartpole", "qlearning/mountain_car"]
+    modes = [False, True] if args.compile else [False]
+    rows = []
+    print(f"{'learner/env':24s} {'mode':8s} " + " ".join(f"{'N=' + str(n):>12s}" for n in args.runs) + "   run-steps/s")
+    for case in cases:
+        for compiled in modes:
+            if compiled and case.startswith("nac"):
+                continue  # NAC's batched solve gains nothing from compilation
+            rates = {n: throughput(case, n, max(32, args.steps // (1 + n // 100)), args.repeats, compiled)
+                     for n in args.runs}
+            rows.append({"case": case, "compiled": compiled, "run_steps_per_s": rates})
+            print(f"{case:24s} {'compiled' if compiled else 'eager':8s} "
+                  + " ".join(f"{rates[n]:12.0f}" for n in args.runs), flush=True)
+    result = {"machine": platform.processor() or platform.machine(), "torch": torch.__version__,
+              "threads": torch.get_num_threads(), "throughput": rows}
+    if args.recipes:
+        result["recipes_wall_s"] = {name: recipe_wall_time(name, ROOT / "results" / f"bench_{name}")
+                                    for name in ("cartpole", "mountain_car")}
+        for name, wall in result["recipes_wall_s"].items():
+            print(f"recipe {name} (full preset): {wall:.0f} s")
+    write_json(args.out, result)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
