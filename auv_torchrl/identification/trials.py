@@ -105,7 +105,7 @@ def synthesize_trials(dof: str, n_trials: int, seed: int, vehicle: AUV | None = 
     All trials are simulated as one batch. The STEP force goes through the thrusters (allocation,
     eq. 4.4, saturation) and the log records the thrusters' body force; the vehicle also feels an
     unlogged slowly varying disturbance of about ``disturbance_N`` [N] (``/5`` in N m) in every
-    DoF, so the other DoFs move a little. Trials whose index is in ``umbilical_trials`` get a
+    DoF, so the other DoFs move a little. Trials whose index (``first + i``) is in ``umbilical_trials`` get a
     3 N lateral pull (the umbilical, 4.4.2) for a third of the run: validation must reject it.
     Trial i draws from its own stream ``run_seed(seed, first + i)``.
     """
@@ -126,7 +126,7 @@ def synthesize_trials(dof: str, n_trials: int, seed: int, vehicle: AUV | None = 
         white = rng.normal(size=(n, 6)) * np.sqrt(1 - alpha**2) * disturbance_N
         white[:, 3:] /= 5.0
         disturbance[i] = lfilter([1.0], [1.0, -alpha], white, axis=0)    # AR(1) / Ornstein-Uhlenbeck
-        if i in umbilical_trials:
+        if first + i in umbilical_trials:
             start = rng.integers(n // 6, n // 2)
             disturbance[i, start:start + n // 3, 1 if dof != "sway" else 0] += 3.0
     heading = np.array([rng.uniform(-np.pi, np.pi) for rng in rngs])

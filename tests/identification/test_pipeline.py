@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from auv_torchrl.auv import VehicleParams
-from auv_torchrl.identification import gradient_fit, identify, synthesize_trials
+from auv_torchrl.identification import aggregate, gradient_fit, identify, synthesize_trials
 
 F64 = torch.float64
 # stated tolerances: relative for damping and added mass, absolute for tau_p [N, N m]
@@ -50,3 +50,13 @@ def test_gradient_fit_from_the_ls_start_agrees(identified):
         ls = res.per_dof[dof].mean
         for key in ("linear_damping", "added_mass"):
             assert est[key] == pytest.approx(ls[key], rel=REL_TOL)
+
+
+def test_gradient_fit_per_trial_from_a_far_start_recovers_truth(identified):
+    truth, res = identified
+    start = truth.scaled(linear_damping=0.7, added_mass=1.4, tau_p=0.0)
+    fit = gradient_fit(res.filtered, res.segments, start, iterations=30, stride_s=5.0)
+    assert set(fit.estimates) == {ft.name for ft in res.filtered}
+    for dof in ("surge", "yaw"):
+        agg = aggregate({n: e[dof] for n, e in fit.estimates.items() if dof in e})
+        _check(agg.mean, truth, dof)
