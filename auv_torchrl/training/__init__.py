@@ -1,13 +1,22 @@
-"""Training layer: N independent runs as one batch, online learners, statistics with 95%
-Student-t intervals, figures, reports and atomic result files (DESIGN.md)."""
+"""Training layer: N independent runs as one batch (``runner``), online learners (``learners``),
+batch-invariant tasks (``tasks``), statistics with 95% Student-t intervals (``stats``), figures
+(``plots``), reports (``report``), a dataclass CLI (``cli``) and atomic result files (``io``).
 
-from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC, OnlineQLearning
-from auv_torchrl.training.plots import plot_learning_curves
-from auv_torchrl.training.report import AlgoResult, write_results
-from auv_torchrl.training.runner import BatchedRunner, RunResult, init_streams
-from auv_torchrl.training.stats import convergence_episode, mean_ci, summarize
-from auv_torchrl.training.tasks import RowwiseCartPole
+Names are imported lazily so that ``auv_torchrl.training.io`` stays light for its other users.
+"""
 
-__all__ = ["BatchedRunner", "RunResult", "init_streams", "OnlineGPOMDP", "OnlineNAC", "OnlineQLearning",
-           "RowwiseCartPole", "mean_ci", "summarize", "convergence_episode", "plot_learning_curves", "AlgoResult",
-           "write_results"]
+import importlib
+
+_EXPORTS = {
+    "BatchedRunner": "runner", "RunResult": "runner", "init_streams": "runner",
+    "OnlineGPOMDP": "learners", "OnlineNAC": "learners", "OnlineQLearning": "learners",
+    "RowwiseCartPole": "tasks", "mean_ci": "stats", "summarize": "stats", "convergence_episode": "stats",
+    "plot_learning_curves": "plots", "AlgoResult": "report", "write_results": "report", "parse_args": "cli",
+}
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
