@@ -8,9 +8,10 @@ eta_dot = J(eta) v the Euler-angle (z-y-x) kinematics. ``p`` is ``VehicleParams.
 (or the same keys with substituted tensors: the gradient fit passes its own). Shapes: velocity,
 pose and force ``[..., 6]``; parameters broadcast against the leading dims.
 
-The step path works on "rows": a DoF-indexed quantity as 6 tensors of the batch shape (one per
-component), so that every operation runs on contiguous memory; the ``[..., 6]`` functions are
-thin wrappers around the row forms.
+The step path is component-major: a DoF-indexed quantity is a [6, ...] block, or its 6 "rows"
+(tensors of the batch shape), so that every operation runs on contiguous memory; parameter
+combinations are computed once per rollout (``constants``). ``acceleration`` and
+``coriolis_force`` are the ``[..., 6]`` entry points for analysis.
 
 Current (optional): a constant, irrotational current ``current_world`` [m/s] in the world frame.
 Damping and the added-mass terms act on the relative velocity v_r = v - (R^T v_c, 0); since
@@ -180,21 +181,6 @@ def coriolis_force(velocity: torch.Tensor, p, relative: torch.Tensor | None = No
     """C_RB(v) v + C_A(v_r) v_r (eq. 4.16), shape [..., 6]."""
     rel = None if relative is None else relative.unbind(-1)
     return torch.stack(coriolis_rows(velocity.unbind(-1), constants(p, velocity.dim() - 1), rel), -1)
-
-
-def damping_force(velocity: torch.Tensor, p) -> torch.Tensor:
-    """D(v) v (eq. 4.11), shape [..., 6]."""
-    return damping_cm(velocity.movedim(-1, 0), constants(p, velocity.dim() - 1)).movedim(0, -1)
-
-
-def restoring_force(pose: torch.Tensor, p) -> torch.Tensor:
-    """G(eta) (eq. 4.7 / 4.8), shape [..., 6]."""
-    return torch.stack(restoring_rows(_trig(pose.unbind(-1)), constants(p, pose.dim() - 1)), -1)
-
-
-def kinematics(velocity: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """eta_dot = J(eta) v, shape [..., 6]."""
-    return torch.stack(kinematics_rows(velocity.unbind(-1), _trig(pose.unbind(-1))), -1)
 
 
 def acceleration(velocity: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, p,

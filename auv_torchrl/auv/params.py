@@ -14,14 +14,6 @@ from torch import nn
 DOFS = ("surge", "sway", "heave", "roll", "pitch", "yaw")
 """Order of every 6-vector (velocity, force, damping, ...)."""
 
-#: units of a DoF's damping / added mass / force, for tables and docstrings
-DOF_UNITS = {
-    "linear_damping": ("N/(m/s)",) * 3 + ("N m/(rad/s)",) * 3,
-    "quadratic_damping": ("N/(m/s)^2",) * 3 + ("N m/(rad/s)^2",) * 3,
-    "added_mass": ("kg",) * 3 + ("kg m^2",) * 3,
-    "tau_p": ("N",) * 3 + ("N m",) * 3,
-}
-
 _FIELDS = ("mass_kg", "buoyancy_kg", "inertia_kg_m2", "added_mass", "linear_damping",
            "quadratic_damping", "tau_p", "center_of_buoyancy_m")
 

@@ -142,3 +142,13 @@ def test_gradcheck_short_rollout():
         return v[:, -1], pose[:, -1]
 
     assert torch.autograd.gradcheck(run, (damping, added, tau))
+
+
+def test_acceleration_at_rest_is_force_over_total_mass():
+    p = VehicleParams.ictineu(dtype=F64)
+    tau = torch.tensor([[2.0, -1.0, 0.5, 0.0, 0.0, 0.3]], dtype=F64)
+    acc = dynamics.acceleration(torch.zeros(1, 6, dtype=F64), torch.zeros(1, 6, dtype=F64), tau, p.as_dict())
+    total = torch.tensor([55 + 26.472, 55 + 29.235, 55 + 29.235, 1, 1, 4.583 + 7.674], dtype=F64)
+    tau_p = torch.tensor([0.326, -0.033, 0.0, 0.0, 0.0, -0.013], dtype=F64)
+    torch.testing.assert_close(acc[0, [0, 1, 2, 5]], ((tau[0] + tau_p) / total)[[0, 1, 2, 5]])
+    assert acc[0, 3:5].abs().max() < 1e-15
