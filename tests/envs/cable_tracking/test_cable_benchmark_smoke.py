@@ -15,4 +15,5 @@ def test_cable_benchmark_script_smoke(tmp_path):
     assert [(r["N"], r["reality_gap"]) for r in result["rows"]] == [(1, False), (1, True), (2, False), (2, True)]
     for r in result["rows"]:
         assert r["raw_batched_steps_per_s"] == r["raw_steps_per_s"] / r["N"] and r["torchrl_steps_per_s"] > 0
+    assert all(r["compiled_steps_per_s"] is None for r in result["rows"])  # only with --compile
     assert result["sim_6_2_env_only_lower_bound_s"] is None  # only estimated when N = 100 is measured
