@@ -49,8 +49,10 @@ class Args:
     """identification trials per DoF (the last one carries the umbilical pull)"""
     duration_s: float = 80.0
     """length of each identification trial"""
+    heldout: int = 5
+    """held-out trials per DoF for the long-horizon simulation"""
     heldout_s: float = 80.0
-    """length of the held-out trial per DoF (figs. 17 - 19: about 80 s)"""
+    """length of each held-out trial (figs. 17 - 19: about 80 s)"""
     dt_s: float = 0.1
     """sampling interval of the logs (10 Hz)"""
     gd_iterations: int = 40
@@ -59,7 +61,7 @@ class Args:
     """simulated window of the gradient fit's multi-step loss"""
 
 
-QUICK = dict(trials=4, duration_s=60.0, gd_iterations=15)
+QUICK = dict(trials=4, duration_s=60.0, gd_iterations=15, heldout=2)
 IDENTIFIED = ("surge", "sway", "yaw")
 PARAMS = {"linear_damping": "D_L", "added_mass": "M_A", "tau_p": "tau_p"}
 # Table 2 of the thesis, typed in as printed (its row "Z" is yaw)
@@ -147,8 +149,8 @@ def main(args: Args) -> dict:
         seed = args.seed * 10 + k           # each DoF its own family of streams
         trials += synthesize_trials(dof, args.trials, seed, duration_s=args.duration_s, dt_s=args.dt_s,
                                     umbilical_trials=(args.trials - 1,))
-        heldout[dof] = synthesize_trials(dof, 1, seed, duration_s=args.heldout_s, dt_s=args.dt_s, first=1000,
-                                         name_prefix=f"{dof}_heldout")[0]
+        heldout[dof] = synthesize_trials(dof, args.heldout, seed, duration_s=args.heldout_s, dt_s=args.dt_s,
+                                         first=1000, name_prefix=f"{dof}_heldout")
     # through the CSV log format, as a user's own logs would come in (DIR/logs/*.csv)
     trials = [read_trial_csv(write_trial_csv(out / "logs" / f"{t.name}.csv", t)) for t in trials]
     res = identify(trials, truth)
@@ -178,16 +180,20 @@ def main(args: Args) -> dict:
             table.append((dof, short, UNITS[dof][list(PARAMS).index(key)], entry))
 
     figs = [_plot_step(out, next(t for t in trials if t.dof == "yaw"))]
-    fts = [filter_trial(heldout[dof]) for dof in IDENTIFIED]
+    held = [t for dof in IDENTIFIED for t in heldout[dof]]
+    fts = [filter_trial(t) for t in held]
     models = {"integral LS": ls_params, "gradient": gd_params, "gradient_pooled": pooled_params,
               "ground truth": truth}
-    sims = _simulate(models, fts, [heldout[dof].tau for dof in IDENTIFIED])
+    sims = _simulate(models, fts, [t.tau for t in held])
     drift = {}
-    for k, (fig_no, dof, ft) in enumerate(zip((17, 18, 19), IDENTIFIED, fts)):
-        meas = _along(dof, ft, ft.raw_pose)
-        drift[dof] = {m: float(abs(_along(dof, ft, sims[m][k][1])[-1] - meas[-1])) for m in models}
+    for fig_no, dof in zip((17, 18, 19), IDENTIFIED):
+        ks = [k for k, t in enumerate(held) if t.dof == dof]
+        ends = {m: [float(abs(_along(dof, fts[k], sims[m][k][1])[-1] - _along(dof, fts[k], fts[k].raw_pose)[-1]))
+                    for k in ks] for m in models}
+        drift[dof] = {m: {"mean": float(np.mean(e)), "max": float(np.max(e)), "per_trial": e} for m, e in ends.items()}
         drift[dof]["unit"] = "m" if DOFS.index(dof) < 3 else "rad"
-        figs.append(_plot_heldout(out, fig_no, dof, ft, {m: sims[m][k] for m in models if m != "gradient_pooled"}))
+        k = ks[0]
+        figs.append(_plot_heldout(out, fig_no, dof, fts[k], {m: sims[m][k] for m in models if m != "gradient_pooled"}))
 
     reports = [{"name": r.name, "dof": r.dof, "kept": r.kept, "reason": r.reason,
                 "valid_s": sum(b - a for a, b in r.segments) * args.dt_s, "delay_s": r.delay.lag_s}
@@ -207,7 +213,7 @@ def main(args: Args) -> dict:
 def _report(args, summary, table, wall) -> str:
     lines = ["# Identification of the Ictineu AUV (thesis chapter 4)", "",
              f"Ran: {args.trials} synthetic STEP trials of {args.duration_s:g} s per DoF (surge, sway, yaw) at "
-             f"{1 / args.dt_s:g} Hz, seed {args.seed}, one held-out {args.heldout_s:g} s trial per DoF; ground truth "
+             f"{1 / args.dt_s:g} Hz, seed {args.seed}, {args.heldout} held-out {args.heldout_s:g} s trials per DoF; ground truth "
              f"= table 2; known mass 55 kg and I_zz 4.583 kg m^2 (eq. 4.20). Integral LS with the one-step "
              f"regression of eq. 4.31 (quadratic damping left out, as in table 2); gradient fit: L-BFGS "
              f"({args.gd_iterations} iterations) through {args.gd_horizon_s:g} s windows of the coupled model, "
@@ -227,19 +233,21 @@ def _report(args, summary, table, wall) -> str:
               "(-0.033 N, -0.013 N m) against its scatter, so its relative error says little; read it against "
               "the std.", "", "## Long-horizon simulation of held-out trials (figs. 17 - 19)", "",
               "Position of a DoF: distance travelled along its body axis (yaw: the angle); drift = |simulated - "
-              "measured| at the end of the run.", "",
-              "| DoF | drift after the run: integral LS | gradient | gradient, pooled | ground-truth model |",
+              f"measured| at the end of the run; mean (max) over {args.heldout} held-out trials, open loop from "
+              "the logged force. The figures show the first held-out trial.", "",
+              "| DoF | integral LS | gradient | gradient, pooled | ground-truth model |",
               "|---|---|---|---|---|"]
+    models = ("integral LS", "gradient", "gradient_pooled", "ground truth")
     for dof, d in summary["drift_after_heldout"].items():
-        lines.append(f"| {dof} | {d['integral LS']:.3f} {d['unit']} | {d['gradient']:.3f} {d['unit']} | "
-                     f"{d['gradient_pooled']:.3f} {d['unit']} | {d['ground truth']:.3f} {d['unit']} |")
-    surge = summary["drift_after_heldout"]["surge"]
+        cells = " | ".join(f"{d[m]['mean']:.3f} ({d[m]['max']:.3f}) {d['unit']}" for m in models)
+        lines.append(f"| {dof} | {cells} |")
+    surge = {m: summary["drift_after_heldout"]["surge"][m]["mean"] for m in models}
     verdict = "within" if surge["integral LS"] < THESIS_DRIFT_M else "beyond"
     lines += ["", f"Surge position drift after {summary['heldout_s']:g} s: {surge['integral LS']:.3f} m with the "
-              f"integral-LS model, {surge['gradient']:.3f} m with the gradient fit; the thesis saw less than "
-              f"{THESIS_DRIFT_M:.2f} m ({verdict} it). Even the ground-truth model drifts "
-              f"({surge['ground truth']:.3f} m): the synthetic vehicle feels an unlogged disturbance, as the real one "
-              "feels its umbilical and the water.", "", "## Trials", ""]
+              f"integral-LS model, {surge['gradient']:.3f} m with the gradient fit (means over the held-out "
+              f"trials); the thesis saw less than {THESIS_DRIFT_M:.2f} m ({verdict} it). Even the ground-truth "
+              f"model drifts ({surge['ground truth']:.3f} m): the synthetic vehicle feels an unlogged disturbance, "
+              "as the real one feels its umbilical and the water.", "", "## Trials", ""]
     rejected = [t for t in summary["trials"] if not t["kept"]]
     cut = [t for t in summary["trials"] if t["kept"] and t["valid_s"] < args.duration_s - 1]
     lines.append(f"{len(summary['trials']) - len(rejected)} of {len(summary['trials'])} trials kept. "

@@ -33,7 +33,8 @@ def test_quick_recipe_writes_a_consistent_summary(tmp_path):
                     assert est["rel_error"] < REL_TOL[key], (dof, key, method)
             assert entry["thesis"] == entry["truth"]      # the synthetic truth is table 2
     drift = summary["drift_after_heldout"]["surge"]
-    assert all(drift[m] >= 0 for m in ("integral LS", "gradient", "ground truth"))
+    for m in ("integral LS", "gradient", "gradient_pooled", "ground truth"):
+        assert len(drift[m]["per_trial"]) == 2 and 0 <= drift[m]["mean"] <= drift[m]["max"]
     assert summary["thesis_surge_drift_m"] == 0.3
     # the umbilical trials (the last of each DoF) are cut or rejected by validation
     last = [t for t in summary["trials"] if t["name"].endswith("_03")]
