@@ -24,6 +24,7 @@ from . import dynamics
 from .controller import VelocityPID
 from .integrators import rk4_step, substeps
 from .params import VehicleParams
+from .thrusters import Thrusters
 
 STATE_KEYS = ("velocity", "pose", "pid_integral", "pid_prev_velocity", "tau")
 
@@ -91,8 +92,6 @@ class AUV(nn.Module):
                  current_world_mps=None, max_integration_dt_s: float = 0.1,
                  dtype: torch.dtype = torch.float32, device=None):
         super().__init__()
-        from .thrusters import Thrusters
-
         self.params = params if params is not None else VehicleParams.ictineu(dtype=dtype, device=device)
         self.thrusters = thrusters if thrusters is not None else Thrusters(dtype=dtype, device=device)
         self.controller = controller if controller is not None else VelocityPID(dtype=dtype, device=device)
@@ -115,9 +114,11 @@ class AUV(nn.Module):
     def initial_state(self, n: int, velocity: torch.Tensor | None = None,
                       pose: torch.Tensor | None = None) -> TensorDict:
         """State of ``n`` vehicles (at rest at the origin unless given), PID state zeroed."""
-        zeros = torch.zeros(n, 6, dtype=self.dtype, device=self.device)
-        velocity = zeros.clone() if velocity is None else torch.as_tensor(velocity, dtype=self.dtype, device=self.device).expand(n, 6).clone()
-        pose = zeros.clone() if pose is None else torch.as_tensor(pose, dtype=self.dtype, device=self.device).expand(n, 6).clone()
+        def rows(x):   # a [6] or [n, 6] value (or zeros) as an [n, 6] tensor of the model's dtype
+            x = torch.zeros(6) if x is None else x
+            return torch.as_tensor(x, dtype=self.dtype, device=self.device).expand(n, 6).clone()
+
+        zeros, velocity, pose = rows(None), rows(velocity), rows(pose)
         _check("velocity", velocity)
         _check("pose", pose)
         return TensorDict({"velocity": velocity, "pose": pose, "pid_integral": zeros.clone(),
