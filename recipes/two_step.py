@@ -250,7 +250,8 @@ def layouts_test(args: Args, actors: dict) -> dict:
                 x_g.append(float(o[2]))
                 if bool(lost | ended):
                     break
-        results[name] = {"path": path, "theta": theta, "x_g": x_g, "lost": bool(lost),
+        end = "lost the cable" if bool(lost) else "reached the end" if len(theta) < args.real_max_steps else "step cap"
+        results[name] = {"path": path, "theta": theta, "x_g": x_g, "lost": bool(lost), "end": end,
                          "cable": env.layout.vertices_m.tolist()}
     return results
 
@@ -326,7 +327,33 @@ def main(args: Args) -> dict:
     summary = write_results(out, recipe="two_step", seed=args.seed, results=results, references={},
                             title="Two-step learning (thesis 6.4): simulation, then the real vehicle",
                             what_was_run=what, figures=[str(f) for f in figs])
+    io.write_text(out / "report.md", (out / "report.md").read_text() + step2_report(real, layouts, args))
     return summary
+
+
+def step2_report(real: dict, layouts: dict, args: Args) -> str:
+    """The markdown section on step 2 and 6.4.6, beside the thesis's (qualitative) results."""
+    total = real["total"]
+    k = max(1, min(5, args.altitude_up_run // 4))
+
+    def mean(a, b):
+        return float(np.mean(total[:, a:b])) if b > a else float("nan")
+
+    up, down = args.altitude_up_run, args.altitude_down_run
+    lines = ["", "## Step 2 and adaptation (6.4.5, 6.4.6)", "",
+             f"Sway + yaw reward per long run, mean of {args.tests} tests (per test and run: step2.json).", "",
+             "| runs | ours | thesis |", "|---|---|---|",
+             f"| first {k} (transferred policy) | {mean(0, k):.2f} | improves over runs (fig. 51) |",
+             f"| {up - k + 1}-{up} (before the altitude change) | {mean(up - k, up):.2f} | |",
+             f"| {up + 1}-{up + k} (1.2 m) | {mean(up, up + k):.2f} | better, re-adapts within ~10 runs (fig. 55) |",
+             f"| {down - k + 1}-{down} (1.2 m, end) | {mean(down - k, down):.2f} | |",
+             f"| {down + 1}-{down + k} (0.8 m again) | {mean(down, down + k):.2f} | back to the 0.8 m level within ~15 runs |",
+             f"| last {k} | {mean(args.real_runs - k, args.real_runs):.2f} | |", "",
+             "Learned policy (test 0, mean actions) on the layouts of fig. 52 (thesis: tracks all four):", ""]
+    for name, res in layouts.items():
+        lines.append(f"- {name}: {res['end']} after {len(res['theta'])} steps, "
+                     f"mean |Theta| {np.mean(np.abs(res['theta'])):.3f} rad, mean |x_g| {np.mean(np.abs(res['x_g'])):.3f}")
+    return "\n".join(lines) + "\n"
 
 
 def run(args: Args, out: Path):
@@ -348,7 +375,7 @@ def run(args: Args, out: Path):
         "tests": args.tests, "runs": args.real_runs, "altitude_1_2_m_runs": [args.altitude_up_run, args.altitude_down_run],
         "transferred_run": best,
         "reward_per_run": {"total": real["total"].tolist(), **{d: v.tolist() for d, v in real["per_dof"].items()}},
-        "layouts": {k: {"steps": len(v["theta"]), "lost": v["lost"],
+        "layouts": {k: {"steps": len(v["theta"]), "end": v["end"],
                         "mean_abs_theta": float(np.mean(np.abs(v["theta"]))),
                         "mean_abs_x_g": float(np.mean(np.abs(v["x_g"])))} for k, v in layouts.items()}})
     what = (f"Step 1: {args.runs} runs x {args.episodes} episodes per algorithm in the simulator (continuous "

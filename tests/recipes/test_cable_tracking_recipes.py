@@ -68,6 +68,8 @@ def test_two_step_smoke(tmp_path):
     step2 = json.loads((tmp_path / "step2.json").read_text())
     assert len(step2["reward_per_run"]["total"]) == 2 and step2["altitude_1_2_m_runs"] == [1, 2]
     assert (tmp_path / "nac_step1.pt").exists()
+    text = ts.step2_report(real, layouts, args)
+    assert "| first 1 (transferred policy) |" in text and text.count("- ") >= 4
     names = {Path(f).name for f in ts.figures(tmp_path, results, real, layouts, args)}
     assert {"fig45_sway.png", "fig46_yaw.png", "fig51_real_rewards.png", "fig55_real_rewards.png",
             "fig52_54_layouts.png"} <= names
