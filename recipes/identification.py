@@ -191,6 +191,10 @@ def main(args: Args) -> dict:
         ends = {m: [float(abs(_along(dof, fts[k], sims[m][k][1])[-1] - _along(dof, fts[k], fts[k].raw_pose)[-1]))
                     for k in ks] for m in models}
         drift[dof] = {m: {"mean": float(np.mean(e)), "max": float(np.max(e)), "per_trial": e} for m, e in ends.items()}
+        # the identification error alone: identified model against the ground-truth model, same force
+        gap = {m: [float(abs(_along(dof, fts[k], sims[m][k][1])[-1] - _along(dof, fts[k], sims["ground truth"][k][1])[-1]))
+                   for k in ks] for m in models if m != "ground truth"}
+        drift[dof]["vs_truth_model"] = {m: float(np.mean(e)) for m, e in gap.items()}
         drift[dof]["unit"] = "m" if DOFS.index(dof) < 3 else "rad"
         k = ks[0]
         figs.append(_plot_heldout(out, fig_no, dof, fts[k], {m: sims[m][k] for m in models if m != "gradient_pooled"}))
@@ -241,6 +245,12 @@ def _report(args, summary, table, wall) -> str:
     for dof, d in summary["drift_after_heldout"].items():
         cells = " | ".join(f"{d[m]['mean']:.3f} ({d[m]['max']:.3f}) {d['unit']}" for m in models)
         lines.append(f"| {dof} | {cells} |")
+    lines += ["", "The identification error alone (identified model against the ground-truth model under the same "
+              "force, mean over the held-out trials):", "", "| DoF | integral LS | gradient | gradient, pooled |",
+              "|---|---|---|---|"]
+    for dof, d in summary["drift_after_heldout"].items():
+        g = d["vs_truth_model"]
+        lines.append(f"| {dof} | " + " | ".join(f"{g[m]:.3f} {d['unit']}" for m in models[:3]) + " |")
     surge = {m: summary["drift_after_heldout"]["surge"][m]["mean"] for m in models}
     verdict = "within" if surge["integral LS"] < THESIS_DRIFT_M else "beyond"
     lines += ["", f"Surge position drift after {summary['heldout_s']:g} s: {surge['integral LS']:.3f} m with the "
