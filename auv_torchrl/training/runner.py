@@ -84,8 +84,11 @@ class BatchedRunner:
         metric: ``"steps"`` (episode length, 6.1) or ``"return"`` (summed reward, 6.3).
         block: batched steps whose action uniforms are drawn at once (speed only; every run
             draws the same amount per step, so the streams stay per-run).
-        compile: ``torch.compile`` the transition (several times faster at full scale after a
-            ~10 s warm-up; fused float kernels may round differently from eager mode).
+        compile: ``torch.compile`` the transition (2-3x faster at full scale after a ~20 s
+            warm-up). Eager mode is batch-invariant (tested); compiled kernels vectorise over the
+            batch and round differently from eager and from other batch sizes, so a compiled run r
+            matches run r of another batch size only statistically (``options={"cpp.simdlen": 1}``
+            restores bitwise invariance, checked by hand, at some speed cost).
     """
 
     def __init__(self, task: Task, learner: Learner, *, runs: int, episodes: int, seed: int = 0,
