@@ -188,12 +188,13 @@ def main(args: Args) -> dict:
     drift = {}
     for fig_no, dof in zip((17, 18, 19), IDENTIFIED):
         ks = [k for k, t in enumerate(held) if t.dof == dof]
-        ends = {m: [float(abs(_along(dof, fts[k], sims[m][k][1])[-1] - _along(dof, fts[k], fts[k].raw_pose)[-1]))
-                    for k in ks] for m in models}
+        end = {m: [_along(dof, fts[k], sims[m][k][1])[-1] for k in ks] for m in models}
+        measured = [_along(dof, fts[k], fts[k].raw_pose)[-1] for k in ks]
+        ends = {m: [float(abs(a - b)) for a, b in zip(e, measured)] for m, e in end.items()}
         drift[dof] = {m: {"mean": float(np.mean(e)), "max": float(np.max(e)), "per_trial": e} for m, e in ends.items()}
         # the identification error alone: identified model against the ground-truth model, same force
-        gap = {m: [float(abs(_along(dof, fts[k], sims[m][k][1])[-1] - _along(dof, fts[k], sims["ground truth"][k][1])[-1]))
-                   for k in ks] for m in models if m != "ground truth"}
+        gap = {m: [float(abs(a - b)) for a, b in zip(e, end["ground truth"])] for m, e in end.items()
+               if m != "ground truth"}
         drift[dof]["vs_truth_model"] = {m: float(np.mean(e)) for m, e in gap.items()}
         drift[dof]["unit"] = "m" if DOFS.index(dof) < 3 else "rad"
         k = ks[0]
@@ -217,8 +218,8 @@ def main(args: Args) -> dict:
 def _report(args, summary, table, wall) -> str:
     lines = ["# Identification of the Ictineu AUV (thesis chapter 4)", "",
              f"Ran: {args.trials} synthetic STEP trials of {args.duration_s:g} s per DoF (surge, sway, yaw) at "
-             f"{1 / args.dt_s:g} Hz, seed {args.seed}, {args.heldout} held-out {args.heldout_s:g} s trials per DoF; ground truth "
-             f"= table 2; known mass 55 kg and I_zz 4.583 kg m^2 (eq. 4.20). Integral LS with the one-step "
+             f"{1 / args.dt_s:g} Hz, seed {args.seed}, {args.heldout} held-out {args.heldout_s:g} s trials per DoF; "
+             f"ground truth = table 2; known mass 55 kg and I_zz 4.583 kg m^2 (eq. 4.20). Integral LS with the one-step "
              f"regression of eq. 4.31 (quadratic damping left out, as in table 2); gradient fit: L-BFGS "
              f"({args.gd_iterations} iterations) through {args.gd_horizon_s:g} s windows of the coupled model, "
              f"started from the LS estimate, per trial and pooled. Wall time {wall:.0f} s.", "",

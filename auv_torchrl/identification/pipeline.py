@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import torch
 
 from ..auv import DOFS, VehicleParams
 from .filtering import DelayCheck, FilterConfig, FilteredTrial, delay_check, filter_trial, valid_segments
