@@ -18,6 +18,8 @@ from ..auv import DOFS, VehicleParams, rollout_body_forces
 from .filtering import FilteredTrial
 
 FIT_FIELDS = ("linear_damping", "added_mass", "tau_p")
+#: fields that may be fitted; all but tau_p are positive and fitted through their logarithm
+FITTABLE = FIT_FIELDS + ("quadratic_damping",)
 
 
 @dataclass
@@ -46,8 +48,9 @@ def _windows(trials, segments, steps: int, stride: int, decimate: int):
 
 def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int]]], start: VehicleParams,
                  *, pooled: bool = False, horizon_s: float = 5.0, stride_s: float = 2.5, fit_dt_s: float = 0.2,
-                 iterations: int = 40) -> GradientFitResult:
-    """Fit ``FIT_FIELDS`` of each trial's DoF by L-BFGS on the windowed prediction loss.
+                 iterations: int = 40, fields: tuple[str, ...] = FIT_FIELDS) -> GradientFitResult:
+    """Fit ``fields`` (default ``FIT_FIELDS``) of each trial's DoF by L-BFGS on the windowed
+    prediction loss.
 
     Args:
         trials, segments: filtered trials and their valid sample ranges (``valid_segments``).
@@ -57,6 +60,7 @@ def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int
         horizon_s: length of each simulated window; ``stride_s``: spacing of window starts.
         fit_dt_s: integration step of the fit (a multiple of the trials' sampling interval).
         iterations: L-BFGS iterations.
+        fields: which of ``FITTABLE`` to fit (add "quadratic_damping" for fast vehicles).
 
     Each window starts from the measured (filtered) velocity and pose and is driven by the
     logged force; the loss is the mean squared velocity error of the fitted DoFs, each divided
@@ -64,6 +68,9 @@ def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int
     """
     if not trials:
         raise ValueError("trials: empty")
+    unknown = [f for f in fields if f not in FITTABLE]
+    if unknown or not fields:
+        raise ValueError(f"fields: expected a non-empty subset of {FITTABLE}, got {tuple(fields)}")
     dt = trials[0].dt_s
     decimate = max(1, int(round(fit_dt_s / dt)))
     steps = max(1, int(round(horizon_s / (dt * decimate))))
@@ -80,11 +87,8 @@ def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int
         raise ValueError("start: expected an unbatched VehicleParams")
     mask_t = torch.as_tensor(mask)
     gi = torch.as_tensor(group)
-    free = {
-        "linear_damping": base["linear_damping"].clamp_min(1e-3).log().expand(n_groups, 6).clone(),
-        "added_mass": base["added_mass"].clamp_min(1e-3).log().expand(n_groups, 6).clone(),
-        "tau_p": base["tau_p"].expand(n_groups, 6).clone(),
-    }
+    free = {name: (base[name] if name == "tau_p" else base[name].clamp_min(1e-3).log()).expand(n_groups, 6).clone()
+            for name in fields}
     for t in free.values():
         t.requires_grad_(True)
     v0_t, p0_t, tau_t, target_t = (torch.as_tensor(a, dtype=f64) for a in (v0, p0, tau, target))
@@ -125,6 +129,6 @@ def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int
     names = ["pooled"] if pooled else [ft.name for ft in trials]
     estimates = {}
     for g, name in enumerate(names):
-        estimates[name] = {DOFS[i]: {k: float(phys[k][g, i]) for k in FIT_FIELDS}
+        estimates[name] = {DOFS[i]: {k: float(phys[k][g, i]) for k in fields}
                            for i in range(6) if mask[g, i]}
     return GradientFitResult(estimates, history, len(v0))

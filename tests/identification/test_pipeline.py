@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from auv_torchrl.auv import VehicleParams
-from auv_torchrl.identification import aggregate, gradient_fit, identify, synthesize_trials
+from auv_torchrl.auv import AUV, VehicleParams
+from auv_torchrl.identification import TERMS, aggregate, gradient_fit, identify, synthesize_trials
 
 F64 = torch.float64
 # stated tolerances: relative for damping and added mass, absolute for tau_p [N, N m]
@@ -60,3 +60,18 @@ def test_gradient_fit_per_trial_from_a_far_start_recovers_truth(identified):
     for dof in ("surge", "yaw"):
         agg = aggregate({n: e[dof] for n, e in fit.estimates.items() if dof in e})
         _check(agg.mean, truth, dof)
+
+
+def test_quadratic_damping_is_recovered_by_both_methods_when_asked_for():
+    quad = torch.tensor([20.0, 0, 0, 0, 0, 0], dtype=F64)
+    truth = VehicleParams.ictineu(dtype=F64).replace(quadratic_damping=quad)
+    trials = synthesize_trials("surge", 4, seed=3, vehicle=AUV(truth, dtype=F64), amplitude=(3.0, 12.0),
+                               duration_s=60.0)
+    res = identify(trials, truth, terms=TERMS)
+    assert res.per_dof["surge"].mean["quadratic_damping"] == pytest.approx(20.0, rel=0.2)
+    start = res.params(truth).scaled(quadratic_damping=0.5)
+    fit = gradient_fit(res.filtered, res.segments, start, pooled=True, iterations=20, stride_s=5.0,
+                       fields=("linear_damping", "added_mass", "tau_p", "quadratic_damping"))
+    assert fit.estimates["pooled"]["surge"]["quadratic_damping"] == pytest.approx(20.0, rel=0.2)
+    with pytest.raises(ValueError, match="fields"):
+        gradient_fit(res.filtered, res.segments, start, fields=("mass_kg",))
