@@ -14,6 +14,7 @@ from torch import nn
 
 from ..modules._batched import batched_linear
 from ..objectives.nac import LSTDQ
+from ..objectives.traces import check_rate
 
 def _softmax_ann_parts(head: nn.Module, obs: torch.Tensor):
     """Hidden activations and action probabilities of a ``SoftmaxHead(ANN)`` (fig. 9, eq. 6.3)."""
@@ -84,10 +85,8 @@ class OnlineGPOMDP:
     n_uniforms = 1
 
     def __init__(self, policy: nn.Module, lmbda: float, alpha: float, reset_traces: bool = True):
-        if not 0.0 <= lmbda <= 1.0:
-            raise ValueError(f"lmbda: must lie in [0, 1], got {lmbda}")
         self.ops = _PolicyOps(policy)
-        self.lmbda, self.alpha, self.reset_traces = float(lmbda), float(alpha), bool(reset_traces)
+        self.lmbda, self.alpha, self.reset_traces = check_rate("lmbda", lmbda), float(alpha), bool(reset_traces)
         self.z = [torch.zeros_like(p) for p in self.ops.params]
 
     def act(self, obs, u):
