@@ -59,7 +59,9 @@ class _PolicyOps:
             self._cache = (obs, parts)
             return (u[..., :1] > parts[1].cumsum(-1)).sum(-1).clamp_(max=parts[1].shape[-1] - 1)
         loc = self.policy.mean(obs)
-        return loc + self.policy._scale(loc) * torch.special.ndtri(u.to(loc.dtype))
+        # float32 uniforms can round to exactly 0 or 1: clamp in float64 so the normal stays finite
+        z = torch.special.ndtri(u.double().clamp(1e-12, 1 - 1e-12)).to(loc.dtype)
+        return loc + self.policy._scale(loc) * z
 
     @torch.no_grad()
     def score(self, obs: torch.Tensor, action: torch.Tensor) -> list[torch.Tensor]:

@@ -144,3 +144,9 @@ def test_policy_gradient_learners_take_one_env_per_run():
     learner = OnlineGPOMDP(_ann(2, dtype=torch.float32), 0.9, 0.1)
     with pytest.raises(ValueError, match="one env per run"):
         learner.act(torch.zeros(2, 3, 2), torch.rand(2, 3, 1))
+
+
+def test_gaussian_actions_stay_finite_when_a_float32_uniform_rounds_to_one():
+    learner = OnlineGPOMDP(_gauss(2, dtype=torch.float32), 0.9, 0.01)
+    a = learner.act(torch.zeros(2, 1, 4), torch.tensor([[[1.0]], [[0.0]]]))
+    assert torch.isfinite(a).all() and a[0, 0, 0] > 0 > a[1, 0, 0]
