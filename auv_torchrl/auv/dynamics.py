@@ -82,9 +82,12 @@ def constants(p, batch_ndim: int) -> dict:
     added = p["added_mass"].unbind(-1)
     inertia = p["inertia_kg_m2"].unbind(-1)
     xb, yb, zb = p["center_of_buoyancy_m"].unbind(-1)
+    quad = p["quadratic_damping"]
+    # zero quadratic damping that no gradient asks for (table 2) costs three passes per stage
+    needed = (torch.is_grad_enabled() and quad.requires_grad) or bool(quad.any())
     return {"m": p["mass_kg"], "added": added, "rot": tuple(i + a for i, a in zip(inertia, added[3:])),
             "net": p["mass_kg"] * g - buoy, "bx": buoy * xb, "by": buoy * yb, "bz": buoy * zb,
-            "lin": col(p["linear_damping"]), "quad": col(p["quadratic_damping"]), "tau_p": col(p["tau_p"]),
+            "lin": col(p["linear_damping"]), "quad": col(quad) if needed else None, "tau_p": col(p["tau_p"]),
             "inv_mass": col(1.0 / mass_diag(p))}
 
 
@@ -144,7 +147,7 @@ def as_column(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 def damping_cm(vel: torch.Tensor, c) -> torch.Tensor:
     """D(v) v with the diagonal D of eq. 4.11, component-major [6, ...]."""
-    return (c["lin"] + c["quad"] * vel.abs()) * vel
+    return (c["lin"] if c["quad"] is None else c["lin"] + c["quad"] * vel.abs()) * vel
 
 
 def derivative_cm(vel: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, c, current_world=None):
@@ -167,8 +170,8 @@ def derivative_cm(vel: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, c, c
         cor[1] = cor[1] + ya * (r * vc[0] - pr * vc[2])
         cor[2] = cor[2] + za * (pr * vc[1] - q * vc[0])
         cor = torch.stack(cor, 0)
-    force = tau + g + c["tau_p"] - cor - damping_cm(rel, c)
-    return force * c["inv_mass"], torch.stack(kinematics_rows(vrows, trig), 0)
+    force = (tau + g).add_(c["tau_p"]).sub_(cor).sub_(damping_cm(rel, c))   # in place: fresh temporaries
+    return force.mul_(c["inv_mass"]), torch.stack(kinematics_rows(vrows, trig), 0)
 
 
 def state_derivative(y: torch.Tensor, tau: torch.Tensor, c, current_world=None) -> torch.Tensor:
