@@ -21,7 +21,8 @@ from auv_torchrl.envs import references
 from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
 from auv_torchrl.modules import ANN, SoftmaxHead
 from auv_torchrl.training.cli import parse_args
-from auv_torchrl.training.learners import OnlineGPOMDP, OnlineQLearning
+from auv_torchrl.training.learners import GreedyQ, OnlineGPOMDP, OnlineQLearning
+from auv_torchrl.training.stats import summarize
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, write_results
 from auv_torchrl.training.runner import BatchedRunner, init_streams
@@ -68,6 +69,8 @@ class Args:
     """value-iteration grid (nodes per axis) of the near-optimal reference"""
     compile: bool = True
     """torch.compile the batched transition (faster at full scale; off in --quick)"""
+    greedy_episodes: int = 1000
+    """episodes per QL run of the learned table's greedy policy (no exploration), for the report"""
     checkpoint_every: int = 100_000
     """batched steps between checkpoints"""
     progress: bool = True
@@ -77,7 +80,8 @@ class Args:
     then once more with all of them and --resume to write the joint report from the checkpoints"""
 
 
-QUICK = dict(runs=4, episodes=100, ql_runs=2, ql_envs=20, ql_episodes=1000, reference_starts=4000, vi_grid=101, compile=False)
+QUICK = dict(runs=4, episodes=100, ql_runs=2, ql_envs=20, ql_episodes=1000, greedy_episodes=50, reference_starts=4000,
+             vi_grid=101, compile=False)
 THESIS = {"gpomdp": (53.0, 6e4), "qlearning": (50.0, 1e7)}  # SPEC 6: final steps, episodes to reach them
 
 
@@ -124,6 +128,12 @@ def main(args: Args) -> dict:
         if not res.finished:
             raise RuntimeError(f"{name}: stopped before every run had its episodes")
         runs[name] = runner
+        if name == "qlearning":  # what the tables learned, without the epsilon-greedy exploration
+            greedy = BatchedRunner(env, GreedyQ(runner.learner.ql), runs=args.ql_runs, envs=10,
+                                   episodes=args.greedy_episodes, seed=args.seed + 1, metric="steps").run()
+            g = summarize(greedy.curves.numpy(), tail=args.greedy_episodes)
+            notes[name] += (f"; the final tables' greedy policy (no exploration) needs {g.final_mean:.2f} +- "
+                            f"{g.final_ci95:.2f} steps ({args.greedy_episodes} episodes per run)")
         results[name] = AlgoResult(res.curves.numpy(), "steps to goal", True, *THESIS[name], notes=notes[name])
 
     sums = {k: r.summary for k, r in results.items()}

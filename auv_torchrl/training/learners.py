@@ -223,3 +223,25 @@ class OnlineQLearning:
 
     def load_state_dict(self, state: dict) -> None:
         self.ql.table.copy_(state["table"])
+
+
+class GreedyQ:
+    """The greedy policy argmax_a Q(s, a) of learned ``QLearning`` tables, frozen: for evaluation
+    runs that measure what the table has learned without the epsilon exploration."""
+
+    n_uniforms = 0
+
+    def __init__(self, ql: nn.Module):
+        self.ql = ql
+
+    def act(self, obs, u):
+        return self.ql.greedy(obs)
+
+    def update(self, *transition) -> None:
+        pass
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass

@@ -20,7 +20,7 @@ def _recipe():
 def test_tiny_run_writes_every_output(tmp_path):
     mc = _recipe()
     args = mc.Args(runs=2, episodes=6, ql_runs=1, ql_envs=3, ql_episodes=9, reference_starts=200, vi_grid=41,
-                   seed=1, out=str(tmp_path), compile=False, progress=False)
+                   greedy_episodes=10, seed=1, out=str(tmp_path), compile=False, progress=False)
     summary = mc.main(args)
     names = {p.name for p in tmp_path.iterdir()}
     assert {"summary.json", "curves.npz", "report.md", "fig28_qlearning.png", "fig30_gpomdp.png",
@@ -38,14 +38,14 @@ def test_tiny_run_writes_every_output(tmp_path):
     # the forward policy beats the random one, the value-iteration policy beats both (SPEC 2.1)
     assert refs["random"] > refs["forward"] > list(refs.values())[-1]
     assert summary["thesis"]["gpomdp"]["final_mean"] == 53.0
-    for algo in ("gpomdp", "qlearning"):
-        assert f"| {algo} |" in (tmp_path / "report.md").read_text()
+    md = (tmp_path / "report.md").read_text()
+    assert "| gpomdp |" in md and "| qlearning |" in md and "greedy policy (no exploration)" in md
 
 
 def test_resume_of_a_finished_run_reproduces_it(tmp_path):
     mc = _recipe()
     args = mc.Args(runs=2, episodes=4, ql_runs=1, ql_envs=2, ql_episodes=4, reference_starts=200, vi_grid=41,
-                   out=str(tmp_path), compile=False, progress=False)
+                   greedy_episodes=4, out=str(tmp_path), compile=False, progress=False)
     first = mc.main(args)
     again = mc.main(mc.Args(**{**vars(args), "resume": True}))
     assert again["results"] == first["results"]
