@@ -2,6 +2,8 @@
 
     python benchmarks/training.py                    # run-steps/s at N = 1, 10, 100, 1000 runs
     python benchmarks/training.py --recipes          # also time each recipe's full preset (long)
+    python benchmarks/training.py --from-results     # also read the stepping times of finished full runs
+                                                     # from results/*/checkpoints (no rerun)
 
 A run-step is one transition of one run (act, env step, learner update, episode bookkeeping);
 N runs step together as one batch, so run-steps/s = N x batched steps/s. Printed as a table and
@@ -69,6 +71,19 @@ def recipe_wall_time(name: str, out: Path) -> float:
     return time.perf_counter() - t0
 
 
+def finished_runs(results: Path) -> dict:
+    """Configuration, batched steps and stepping wall time of every recipe checkpoint under ``results``."""
+    out = {}
+    for ck in sorted(results.glob("*/checkpoints/*.pt")):
+        state = torch.load(ck, weights_only=False)
+        cfg = state["config"]
+        out[f"{ck.parent.parent.name}/{ck.stem}"] = {
+            "runs": cfg["runs"], "episodes": cfg["episodes"], "envs": cfg["envs"],
+            "batched_steps": state["step_count"], "wall_s": state["wall_s"],
+            "finished": bool((state["ep_count"] >= cfg["episodes"]).all())}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, nargs="+", default=[1, 10, 100, 1000])
@@ -76,6 +91,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compile", action="store_true", help="also time the torch.compile'd transition")
     ap.add_argument("--recipes", action="store_true", help="time each recipe's full preset (tens of minutes)")
+    ap.add_argument("--from-results", action="store_true",
+                    help="read wall time and steps of finished runs from results/*/checkpoints/*.pt")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "training.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -99,6 +116,11 @@ def main() -> None:
                                     for name in ("cartpole", "mountain_car")}
         for name, wall in result["recipes_wall_s"].items():
             print(f"recipe {name} (full preset): {wall:.0f} s")
+    if args.from_results:
+        result["recipe_runs"] = finished_runs(ROOT / "results")
+        for key, r in result["recipe_runs"].items():
+            print(f"full run {key}: {r['runs']} runs x {r['episodes']} episodes ({r['envs']} envs/run), "
+                  f"{r['batched_steps']} batched steps, {r['wall_s']:.0f} s stepping")
     write_json(args.out, result)
     print(f"wrote {args.out}")
 
