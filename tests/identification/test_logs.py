@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from auv_torchrl.identification import COLUMNS, read_trial_csv, synthesize_trials, write_trial_csv
+from auv_torchrl.identification import COLUMNS, filter_trial, read_trial_csv, synthesize_trials, write_trial_csv
 
 
 @pytest.fixture(scope="module")
@@ -44,3 +44,18 @@ def test_missing_column_nan_and_text_are_named(tmp_path):
     _write(tmp_path / "s.csv", COLUMNS, rows[:5])
     with pytest.raises(ValueError, match="too short"):
         read_trial_csv(tmp_path / "s.csv", dof="sway")
+
+
+def test_extra_columns_are_ignored_and_jittery_logs_resample(tmp_path, trial):
+    rng = np.random.default_rng(0)
+    t = trial.time_s + rng.uniform(-0.03, 0.03, trial.time_s.size)
+    t[0] = trial.time_s[0]
+    header = list(COLUMNS) + ["dvl_u_mps"]
+    rows = [[f"{x:.12g}" for x in (t[i], *trial.pose[i], *trial.tau[i])] + ["0.1"] for i in range(t.size)]
+    _write(tmp_path / "j.csv", header, rows)
+    jittery = read_trial_csv(tmp_path / "j.csv", dof="yaw")
+    with pytest.raises(ValueError, match="resample"):
+        filter_trial(jittery)
+    uniform = jittery.resampled(0.1)
+    np.testing.assert_allclose(np.diff(uniform.time_s), 0.1, atol=1e-9)
+    assert filter_trial(uniform).velocity.shape == (uniform.time_s.size, 6)
