@@ -46,7 +46,7 @@ class Args:
     quick: bool = False
     """small preset that ends well under a minute"""
     trials: int = 10
-    """identification trials per DoF (the last one carries the umbilical pull)"""
+    """identification trials per DoF (from 3 trials on, the last one carries the umbilical pull)"""
     duration_s: float = 80.0
     """length of each identification trial"""
     heldout: int = 5
@@ -148,7 +148,7 @@ def main(args: Args) -> dict:
     for k, dof in enumerate(IDENTIFIED):
         seed = args.seed * 10 + k           # each DoF its own family of streams
         trials += synthesize_trials(dof, args.trials, seed, duration_s=args.duration_s, dt_s=args.dt_s,
-                                    umbilical_trials=(args.trials - 1,))
+                                    umbilical_trials=(args.trials - 1,) if args.trials >= 3 else ())
         heldout[dof] = synthesize_trials(dof, args.heldout, seed, duration_s=args.heldout_s, dt_s=args.dt_s,
                                          first=1000, name_prefix=f"{dof}_heldout")
     # through the CSV log format, as a user's own logs would come in (DIR/logs/*.csv)
