@@ -22,7 +22,7 @@ from torch import nn
 
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv
 from auv_torchrl.envs.cable_tracking.env import OBS_BOUNDS, START_UNIFORMS
-from auv_torchrl.envs.cable_tracking.references import mean_return, proportional_action, zero_action
+from auv_torchrl.envs.cable_tracking.references import mean_returns, proportional_action, zero_action
 from auv_torchrl.modules import ANN, BarycentricInterpolator, GaussianHead, uniform_mesh
 from auv_torchrl.training.cli import parse_args
 from auv_torchrl.training.learners import OnlineGPOMDP
@@ -148,8 +148,8 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
     """Both approximators' learning curves, the reference levels and what was run."""
     out = Path(args.out)
     task = RunnerTask(CableTrackingEnv(batch_size=(args.runs, 1), reward="discrete"))
-    refs = {"proportional controller": mean_return(proportional_action, args.reference_starts, args.seed),
-            "no action": mean_return(zero_action, args.reference_starts, args.seed)}
+    refs = {"proportional controller": mean_returns(proportional_action, args.reference_starts, args.seed)["reward"],
+            "no action": mean_returns(zero_action, args.reference_starts, args.seed)["reward"]}
     means = {"gpomdp_ann": ANN(4, args.hidden, 2, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)),
              "gpomdp_barycentric": barycentric_sub_policies(args.runs, args.divisions, args.init_bound,
                                                             init_streams(args.runs, args.seed))}

@@ -32,6 +32,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from auv_torchrl.envs.cable_tracking import LAYOUTS, CableTrackingEnv, RealityGap  # noqa: E402
+from auv_torchrl.envs.cable_tracking.references import mean_returns, proportional_action, zero_action  # noqa: E402
 from auv_torchrl.modules import GaussianHead, LinearGaussian, QuadraticFeatures  # noqa: E402
 from auv_torchrl.random import BatchedStreams  # noqa: E402
 from auv_torchrl.training import io, report  # noqa: E402
@@ -91,6 +92,8 @@ class Args:
     """run from which the altitude is back at 0.8 m"""
     real_max_steps: int = 1500
     """cap of one long run (150 s)"""
+    reference_starts: int = 1000
+    """episodes per reference level (proportional controller, no action)"""
     compile: bool = True
     """torch.compile step 1's batched transition (off in --quick)"""
     checkpoint_every: int = 20_000
@@ -99,7 +102,8 @@ class Args:
     """tqdm progress bars"""
 
 
-QUICK = dict(runs=3, episodes=8, tests=2, real_runs=4, altitude_up_run=2, altitude_down_run=3, compile=False)
+QUICK = dict(runs=3, episodes=8, tests=2, real_runs=4, altitude_up_run=2, altitude_down_run=3, reference_starts=64,
+             compile=False)
 THESIS = {"nac_sway": (-15.0, 1100.0), "nac_yaw": (-6.0, 1400.0), "gpomdp_sway": (-35.0, 2200.0),
           "gpomdp_yaw": (-19.0, 600.0)}  # SPEC 6 / 6.4.4: final reward, episodes to reach it
 
@@ -256,10 +260,18 @@ def layouts_test(args: Args, actors: dict) -> dict:
     return results
 
 
+def references(args: Args) -> dict[str, dict[str, float]]:
+    """Per-DoF continuous returns (6.4.2) of the proportional controller and of doing nothing, step 1's start law."""
+    return {name: mean_returns(policy, args.reference_starts, args.seed, reward="continuous")
+            for name, policy in (("proportional controller", proportional_action), ("no action", zero_action))}
+
+
 def figures(out: Path, step1_results: dict, real: dict, layouts: dict, args: Args) -> list[Path]:
     sums = {k: r.summary for k, r in step1_results.items()}
+    refs = references(args)
     figs = [plot_learning_curves(out / f"fig{45 + i}_{d}.png", {f"nac_{d}": sums[f"nac_{d}"], f"gpomdp_{d}": sums[f"gpomdp_{d}"]},
-                                 ylabel="reward per episode", title=f"{d} policy, NAC vs GPOMDP (cf. fig. {45 + i})")
+                                 references={name: r[d] for name, r in refs.items()}, ylabel="reward per episode",
+                                 title=f"{d} policy, NAC vs GPOMDP (cf. fig. {45 + i})")
             for i, d in enumerate(DOFS)]
 
     def save(fig, name):

@@ -23,14 +23,15 @@ def zero_action(obs: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def mean_return(policy, starts: int, seed: int = 0, **env_kwargs) -> float:
-    """Mean episode return of a deterministic ``policy(obs) -> action`` over ``starts`` episodes."""
+def mean_returns(policy, starts: int, seed: int = 0, **env_kwargs) -> dict[str, float]:
+    """Mean episode returns of a deterministic ``policy(obs) -> action`` over ``starts`` episodes:
+    of ``"reward"`` (the env's reward mode) and of the per-DoF continuous rewards ``"sway"``, ``"yaw"`` (6.4.2)."""
     env = CableTrackingEnv(batch_size=(starts,), seed=seed, **env_kwargs)
     state = env.reset()["state"]
-    total = torch.zeros(starts, dtype=torch.float64)
+    total = torch.zeros(starts, 3, dtype=torch.float64)
     alive = torch.ones(starts, dtype=torch.bool)
     for _ in range(env.max_steps):
         state, reward, terminated, _ = env.advance(state, policy(env.observation(state)))
-        total += reward.double() * alive
+        total += torch.stack([reward, *env.dof_rewards(state)], -1).double() * alive[:, None]
         alive &= ~terminated
-    return float(total.mean())
+    return dict(zip(("reward", "sway", "yaw"), total.mean(0).tolist()))

@@ -59,7 +59,7 @@ def test_sub_policy_means_route_observations_and_scores():
 def test_two_step_smoke(tmp_path):
     ts = load("two_step")
     args = ts.Args(runs=2, episodes=2, tests=2, real_runs=3, altitude_up_run=1, altitude_down_run=2, real_max_steps=40,
-                   compile=False, progress=False, out=str(tmp_path))
+                   reference_starts=8, compile=False, progress=False, out=str(tmp_path))
     results, real, layouts, what = ts.run(args, tmp_path)
     assert set(results) == {"nac_sway", "nac_yaw", "gpomdp_sway", "gpomdp_yaw"}
     assert all(r.curves.shape == (2, 2) and (r.curves <= 0).all() for r in results.values())
