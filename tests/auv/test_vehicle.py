@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from auv_torchrl.auv import AUV, STATE_KEYS, VehicleParams
+from auv_torchrl.auv import AUV, STATE_KEYS, Thrusters, VehicleParams
 
 F64 = torch.float64
 
@@ -86,3 +86,15 @@ def test_two_dimensional_batches_with_per_vehicle_parameters():
             s1 = one.step(s1, sp[0, :1], 0.1)
     torch.testing.assert_close(state["pose"][1, 2], s1["pose"][0])
     assert not torch.allclose(state["pose"][0, 0], s1["pose"][0])
+
+
+def test_per_vehicle_current_and_thruster_coefficients():
+    currents = torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.1, 0.0]], dtype=F64)
+    coeff = torch.tensor([[2.2e-4] * 6, [1.1e-4] * 6], dtype=F64)
+    both = AUV(thrusters=Thrusters(forward_coeff=coeff, dtype=F64), current_world_mps=currents, dtype=F64)
+    sp = torch.tensor([0.2, 0.0, 0.0, 0, 0, 0.1], dtype=F64).expand(2, 30, 6).contiguous()
+    with torch.no_grad():
+        out = both.simulate(sp, 0.1)["pose"]
+        for k in range(2):
+            one = AUV(thrusters=Thrusters(forward_coeff=coeff[k], dtype=F64), current_world_mps=currents[k], dtype=F64)
+            torch.testing.assert_close(out[k], one.simulate(sp[:1], 0.1)["pose"][0])
