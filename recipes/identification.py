@@ -13,6 +13,12 @@ estimate, per trial and pooled. Held-out 80 s trials are re-simulated open loop 
 force (figs. 17 - 19) and the position drift after 80 s is reported beside the thesis's < 30 cm.
 The trials pass through the CSV log format (``DIR/logs``) before identification, as real logs
 would (``auv_torchrl.identification.logs`` documents the columns).
+
+Your own vehicle: ``--logs FOLDER --mass-kg M --izz-kg-m2 I`` identifies the CSV logs in FOLDER
+instead (any of surge, sway, heave, yaw; the last log of each DoF with two or more is held out
+for the long-horizon simulation); the table then has no ground-truth column.
+
+    python recipes/identification.py --logs my_logs --mass-kg 60 --izz-kg-m2 5 --out results/mine
 """
 
 from __future__ import annotations
@@ -59,6 +65,12 @@ class Args:
     """L-BFGS iterations of each gradient fit"""
     gd_horizon_s: float = 5.0
     """simulated window of the gradient fit's multi-step loss"""
+    logs: str = ""
+    """folder of your own CSV logs to identify instead of synthetic trials (see the module docstring)"""
+    mass_kg: float = 55.0
+    """known mass of the logged vehicle (eq. 4.20; with --logs)"""
+    izz_kg_m2: float = 4.583
+    """known yaw inertia of the logged vehicle (eq. 4.20; with --logs)"""
 
 
 QUICK = dict(trials=4, duration_s=60.0, gd_iterations=15, heldout=2)
@@ -68,7 +80,9 @@ PARAMS = {"linear_damping": "D_L", "added_mass": "M_A", "tau_p": "tau_p"}
 TABLE2 = {"surge": {"linear_damping": 10.974, "added_mass": 26.472, "tau_p": 0.326},
           "sway": {"linear_damping": 12.286, "added_mass": 29.235, "tau_p": -0.033},
           "yaw": {"linear_damping": 3.183, "added_mass": 7.674, "tau_p": -0.013}}
-UNITS = {"surge": ("N/(m/s)", "kg", "N"), "sway": ("N/(m/s)", "kg", "N"), "yaw": ("N m/(rad/s)", "kg m^2", "N m")}
+UNITS = {"surge": ("N/(m/s)", "kg", "N"), "sway": ("N/(m/s)", "kg", "N"), "heave": ("N/(m/s)", "kg", "N"),
+         "yaw": ("N m/(rad/s)", "kg m^2", "N m")}
+FIG_NO = {"surge": "17", "sway": "18", "heave": "18b", "yaw": "19"}
 THESIS_DRIFT_M = 0.30
 
 
@@ -99,7 +113,7 @@ def _along(dof, ft, pose):
     """Position of the DoF: yaw angle, or distance travelled along the body axis of a linear DoF
     (increments projected on the heading of the moment), as in the decoupled figs. 17 - 18."""
     i = DOFS.index(dof)
-    if i >= 3:
+    if i >= 2:                     # heave (a level vehicle: depth) and yaw
         return pose[:, i]
     psi = pose[:-1, 5] + (np.pi / 2 if dof == "sway" else 0.0)
     step = np.diff(pose[:, :2], axis=0)
@@ -107,12 +121,15 @@ def _along(dof, ft, pose):
 
 
 def _plot_step(out, trial):
+    i = DOFS.index(trial.dof)
+    unit = UNITS[trial.dof][2]
     fig, ax = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-    ax[0].step(trial.time_s, trial.setpoint, where="post")
-    ax[0].set_ylabel("STEP set-point [N m]")
-    ax[0].set_title(f"STEP input of a yaw trial ({trial.name}, cf. fig. 16)")
-    ax[1].plot(trial.time_s, trial.tau[:, 5], lw=0.8)
-    ax[1].set_ylabel("logged yaw moment [N m]")
+    if trial.setpoint is not None:
+        ax[0].step(trial.time_s, trial.setpoint, where="post")
+    ax[0].set_ylabel(f"STEP set-point [{unit}]")
+    ax[0].set_title(f"STEP input of a {trial.dof} trial ({trial.name}, cf. fig. 16)")
+    ax[1].plot(trial.time_s, trial.tau[:, i], lw=0.8)
+    ax[1].set_ylabel(f"logged {trial.dof} force [{unit}]")
     ax[1].set_xlabel("time [s]")
     path = save_figure(Path(out) / "fig16_step_input.png", fig, dpi=110)
     plt.close(fig)
@@ -138,12 +155,7 @@ def _plot_heldout(out, fig_no, dof, ft, sims):
     return path
 
 
-def main(args: Args) -> dict:
-    if args.quick:
-        args = replace(args, **QUICK)
-    t0 = time.perf_counter()
-    out = Path(args.out)
-    truth = VehicleParams.ictineu(dtype=torch.float64)
+def _synthetic(args: Args, out: Path):
     trials, heldout = [], {}
     for k, dof in enumerate(IDENTIFIED):
         seed = args.seed * 10 + k           # each DoF its own family of streams
@@ -152,60 +164,101 @@ def main(args: Args) -> dict:
         heldout[dof] = synthesize_trials(dof, args.heldout, seed, duration_s=args.heldout_s, dt_s=args.dt_s,
                                          first=1000, name_prefix=f"{dof}_heldout")
     # through the CSV log format, as a user's own logs would come in (DIR/logs/*.csv)
-    trials = [read_trial_csv(write_trial_csv(out / "logs" / f"{t.name}.csv", t)) for t in trials]
-    res = identify(trials, truth)
-    ls_params = res.params(truth)
+    return [read_trial_csv(write_trial_csv(out / "logs" / f"{t.name}.csv", t)) for t in trials], heldout
+
+
+def _own_logs(folder: Path):
+    paths = sorted(folder.glob("*.csv"))
+    if not paths:
+        raise ValueError(f"logs: no *.csv file in {folder}")
+    trials, heldout = [], {}
+    for dof in DOFS:
+        mine = [t for t in (read_trial_csv(p) for p in paths) if t.dof == dof]
+        if len(mine) >= 2:
+            heldout[dof] = mine[-1:]
+            mine = mine[:-1]
+        trials += mine
+    return trials, heldout
+
+
+def main(args: Args) -> dict:
+    if args.quick:
+        args = replace(args, **QUICK)
+    t0 = time.perf_counter()
+    out = Path(args.out)
+    truth = VehicleParams.ictineu(dtype=torch.float64)
+    if args.logs:
+        inertia = truth.inertia_kg_m2.detach().clone()
+        inertia[2] = args.izz_kg_m2
+        known = truth.replace(mass_kg=torch.tensor(args.mass_kg, dtype=torch.float64),
+                              buoyancy_kg=torch.tensor(args.mass_kg, dtype=torch.float64), inertia_kg_m2=inertia)
+        truth = None
+        trials, heldout = _own_logs(Path(args.logs))
+    else:
+        known = truth
+        trials, heldout = _synthetic(args, out)
+    res = identify(trials, known)
+    dofs = [d for d in DOFS if d in res.per_dof]
+    ls_params = res.params(known)
     per_trial = gradient_fit(res.filtered, res.segments, ls_params, horizon_s=args.gd_horizon_s,
                              iterations=args.gd_iterations)
     pooled = gradient_fit(res.filtered, res.segments, ls_params, pooled=True, horizon_s=args.gd_horizon_s,
                           iterations=args.gd_iterations)
-    gd = {dof: _gd_aggregate(per_trial, dof) for dof in IDENTIFIED}
-    gd_params = res.params(truth, source={dof: agg.mean for dof, agg in gd.items()})
-    pooled_params = res.params(truth, source=pooled.estimates["pooled"])
+    gd = {dof: _gd_aggregate(per_trial, dof) for dof in dofs}
+    gd_params = res.params(known, source={dof: agg.mean for dof, agg in gd.items()})
+    pooled_params = res.params(known, source=pooled.estimates["pooled"])
 
+    rel = lambda est, t: None if t is None else abs(est - t) / abs(t)
     table, summary_dofs = [], {}
-    for dof in IDENTIFIED:
+    for dof in dofs:
         i = DOFS.index(dof)
         summary_dofs[dof] = {}
         for key, short in PARAMS.items():
-            t = float(getattr(truth, key).detach()[i])
-            entry = {"truth": t, "thesis": TABLE2[dof][key]}
+            t = None if truth is None else float(getattr(truth, key).detach()[i])
+            entry = {"truth": t, "thesis": TABLE2.get(dof, {}).get(key)}
             for method, agg in (("integral_ls", res.per_dof[dof]), ("gradient", gd[dof])):
                 est, std = agg.mean[key], agg.std[key]
-                entry[method] = {"estimate": est, "std": std, "rel_error": abs(est - t) / abs(t),
-                                 "n_trials": len(agg.kept)}
+                entry[method] = {"estimate": est, "std": std, "rel_error": rel(est, t), "n_trials": len(agg.kept)}
             pe = pooled.estimates["pooled"][dof][key]
-            entry["gradient_pooled"] = {"estimate": pe, "rel_error": abs(pe - t) / abs(t)}
+            entry["gradient_pooled"] = {"estimate": pe, "rel_error": rel(pe, t)}
             summary_dofs[dof][key] = entry
             table.append((dof, short, UNITS[dof][list(PARAMS).index(key)], entry))
 
-    figs = [_plot_step(out, next(t for t in trials if t.dof == "yaw"))]
-    held = [t for dof in IDENTIFIED for t in heldout[dof]]
+    figs = [_plot_step(out, next((t for t in trials if t.dof == "yaw"), trials[0]))]
+    held = [t for dof in dofs for t in heldout.get(dof, [])]
     fts = [filter_trial(t) for t in held]
-    models = {"integral LS": ls_params, "gradient": gd_params, "gradient_pooled": pooled_params,
-              "ground truth": truth}
-    sims = _simulate(models, fts, [t.tau for t in held])
+    models = {"integral LS": ls_params, "gradient": gd_params, "gradient_pooled": pooled_params}
+    if truth is not None:
+        models["ground truth"] = truth
+    sims = _simulate(models, fts, [t.tau for t in held]) if held else {}
     drift = {}
-    for fig_no, dof in zip((17, 18, 19), IDENTIFIED):
+    for dof in dofs:
+        if dof not in heldout:
+            continue
+        fig_no = FIG_NO[dof]
         ks = [k for k, t in enumerate(held) if t.dof == dof]
         end = {m: [_along(dof, fts[k], sims[m][k][1])[-1] for k in ks] for m in models}
         measured = [_along(dof, fts[k], fts[k].raw_pose)[-1] for k in ks]
         ends = {m: [float(abs(a - b)) for a, b in zip(e, measured)] for m, e in end.items()}
         drift[dof] = {m: {"mean": float(np.mean(e)), "max": float(np.max(e)), "per_trial": e} for m, e in ends.items()}
-        # the identification error alone: identified model against the ground-truth model, same force
-        gap = {m: [float(abs(a - b)) for a, b in zip(e, end["ground truth"])] for m, e in end.items()
-               if m != "ground truth"}
-        drift[dof]["vs_truth_model"] = {m: float(np.mean(e)) for m, e in gap.items()}
+        if truth is not None:   # the identification error alone: against the ground-truth model, same force
+            gap = {m: [float(abs(a - b)) for a, b in zip(e, end["ground truth"])] for m, e in end.items()
+                   if m != "ground truth"}
+            drift[dof]["vs_truth_model"] = {m: float(np.mean(e)) for m, e in gap.items()}
         drift[dof]["unit"] = "m" if DOFS.index(dof) < 3 else "rad"
         k = ks[0]
         figs.append(_plot_heldout(out, fig_no, dof, fts[k], {m: sims[m][k] for m in models if m != "gradient_pooled"}))
 
+    length = {t.name: (t.time_s[-1] - t.time_s[0], t.dt_s) for t in trials}
     reports = [{"name": r.name, "dof": r.dof, "kept": r.kept, "reason": r.reason,
-                "valid_s": sum(b - a for a, b in r.segments) * args.dt_s, "delay_s": r.delay.lag_s}
+                "duration_s": float(length[r.name][0]),
+                "valid_s": float(sum(b - a for a, b in r.segments) * length[r.name][1]), "delay_s": r.delay.lag_s}
                for r in res.reports]
     wall = time.perf_counter() - t0
-    summary = {"recipe": "identification", "seed": args.seed, "args": asdict(args), "per_dof": summary_dofs,
-               "drift_after_heldout": drift, "heldout_s": args.heldout_s, "thesis_surge_drift_m": THESIS_DRIFT_M,
+    summary = {"recipe": "identification", "seed": args.seed, "args": asdict(args),
+               "source": args.logs or "synthetic (ground truth = table 2)", "per_dof": summary_dofs,
+               "drift_after_heldout": drift,
+               "heldout_s": max((float(t.time_s[-1] - t.time_s[0]) for t in held), default=None), "thesis_surge_drift_m": THESIS_DRIFT_M,
                "trials": reports, "gradient_fit": {"per_trial_final_loss": per_trial.loss_history[-1],
                                                    "pooled_final_loss": pooled.loss_history[-1],
                                                    "windows": per_trial.n_windows},
@@ -215,58 +268,78 @@ def main(args: Args) -> dict:
     return summary
 
 
+def _fmt(x, pct=False) -> str:
+    if x is None:
+        return "—"
+    return f"{100 * x:.1f}%" if pct else f"{x:.3f}"
+
+
 def _report(args, summary, table, wall) -> str:
+    synthetic = not args.logs
+    drift = summary["drift_after_heldout"]
+    if synthetic:
+        ran = (f"Ran: {args.trials} synthetic STEP trials of {args.duration_s:g} s per DoF (surge, sway, yaw) at "
+               f"{1 / args.dt_s:g} Hz, seed {args.seed}, {args.heldout} held-out {args.heldout_s:g} s trials per "
+               "DoF; ground truth = table 2; known mass 55 kg and I_zz 4.583 kg m^2 (eq. 4.20).")
+    else:
+        ran = (f"Ran on the logs in `{args.logs}` ({len(summary['trials'])} identification trials, the last log of "
+               f"each DoF with two or more held out); known mass {args.mass_kg:g} kg and I_zz {args.izz_kg_m2:g} "
+               "kg m^2 (eq. 4.20); no ground truth, so no error columns.")
     lines = ["# Identification of the Ictineu AUV (thesis chapter 4)", "",
-             f"Ran: {args.trials} synthetic STEP trials of {args.duration_s:g} s per DoF (surge, sway, yaw) at "
-             f"{1 / args.dt_s:g} Hz, seed {args.seed}, {args.heldout} held-out {args.heldout_s:g} s trials per DoF; "
-             f"ground truth = table 2; known mass 55 kg and I_zz 4.583 kg m^2 (eq. 4.20). Integral LS with the one-step "
-             f"regression of eq. 4.31 (quadratic damping left out, as in table 2); gradient fit: L-BFGS "
-             f"({args.gd_iterations} iterations) through {args.gd_horizon_s:g} s windows of the coupled model, "
-             f"started from the LS estimate, per trial and pooled. Wall time {wall:.0f} s.", "",
-             "The ground truth *is* table 2, so the thesis column equals the truth column: what is compared with "
-             "the thesis is that its pipeline recovers its own numbers from noisy trials, and the drift.", "",
-             "| DoF | parameter | integral LS (mean ± std over trials) | gradient fit (mean ± std) | "
-             "gradient, pooled | truth | thesis (table 2) |",
-             "|---|---|---|---|---|---|---|"]
+             ran + " Integral LS with the one-step regression of eq. 4.31 (quadratic damping left out, as in "
+             f"table 2); gradient fit: L-BFGS ({args.gd_iterations} iterations) through {args.gd_horizon_s:g} s "
+             f"windows of the coupled model, started from the LS estimate, per trial and pooled. Wall time "
+             f"{wall:.0f} s.", ""]
+    if synthetic:
+        lines += ["The ground truth *is* table 2, so the thesis column equals the truth column: what is compared "
+                  "with the thesis is that its pipeline recovers its own numbers from noisy trials, and the drift.", ""]
+    lines += ["| DoF | parameter | integral LS (mean ± std over trials) | gradient fit (mean ± std) | "
+              "gradient, pooled | truth | thesis (table 2) |", "|---|---|---|---|---|---|---|"]
     for dof, short, unit, e in table:
         ls, gd = e["integral_ls"], e["gradient"]
         lines.append(f"| {dof} | {short} [{unit}] | {ls['estimate']:.3f} ± {ls['std']:.3f} "
-                     f"({100 * ls['rel_error']:.1f}%) | {gd['estimate']:.3f} ± {gd['std']:.3f} "
-                     f"({100 * gd['rel_error']:.1f}%) | {e['gradient_pooled']['estimate']:.3f} | "
-                     f"{e['truth']:.3f} | {e['thesis']:.3f} |")
-    lines += ["", "Percentages: relative error of the mean against the truth. tau_p of sway and yaw is tiny "
-              "(-0.033 N, -0.013 N m) against its scatter, so its relative error says little; read it against "
-              "the std.", "", "## Long-horizon simulation of held-out trials (figs. 17 - 19)", "",
+                     f"({_fmt(ls['rel_error'], True)}) | {gd['estimate']:.3f} ± {gd['std']:.3f} "
+                     f"({_fmt(gd['rel_error'], True)}) | {e['gradient_pooled']['estimate']:.3f} | "
+                     f"{_fmt(e['truth'])} | {_fmt(e['thesis'])} |")
+    if synthetic:
+        lines += ["", "Percentages: relative error of the mean against the truth. tau_p of sway and yaw is tiny "
+                  "(-0.033 N, -0.013 N m) against its scatter, so its relative error says little; read it against "
+                  "the std."]
+    models = [m for m in ("integral LS", "gradient", "gradient_pooled", "ground truth")
+              if drift and m in next(iter(drift.values()))]
+    lines += ["", "## Long-horizon simulation of held-out trials (figs. 17 - 19)", "",
               "Position of a DoF: distance travelled along its body axis (yaw: the angle); drift = |simulated - "
-              f"measured| at the end of the run; mean (max) over {args.heldout} held-out trials, open loop from "
-              "the logged force. The figures show the first held-out trial.", "",
-              "| DoF | integral LS | gradient | gradient, pooled | ground-truth model |",
-              "|---|---|---|---|---|"]
-    models = ("integral LS", "gradient", "gradient_pooled", "ground truth")
-    for dof, d in summary["drift_after_heldout"].items():
-        cells = " | ".join(f"{d[m]['mean']:.3f} ({d[m]['max']:.3f}) {d['unit']}" for m in models)
-        lines.append(f"| {dof} | {cells} |")
-    lines += ["", "The identification error alone (identified model against the ground-truth model under the same "
-              "force, mean over the held-out trials):", "", "| DoF | integral LS | gradient | gradient, pooled |",
-              "|---|---|---|---|"]
-    for dof, d in summary["drift_after_heldout"].items():
-        g = d["vs_truth_model"]
-        lines.append(f"| {dof} | " + " | ".join(f"{g[m]:.3f} {d['unit']}" for m in models[:3]) + " |")
-    surge = {m: summary["drift_after_heldout"]["surge"][m]["mean"] for m in models}
-    verdict = "within" if surge["integral LS"] < THESIS_DRIFT_M else "beyond"
-    lines += ["", f"Surge position drift after {summary['heldout_s']:g} s: {surge['integral LS']:.3f} m with the "
-              f"integral-LS model, {surge['gradient']:.3f} m with the gradient fit (means over the held-out "
-              f"trials); the thesis saw less than {THESIS_DRIFT_M:.2f} m ({verdict} it). Even the ground-truth "
-              f"model drifts ({surge['ground truth']:.3f} m): the synthetic vehicle feels an unlogged disturbance, "
-              "as the real one feels its umbilical and the water.", "", "## Trials", ""]
+              "measured| at the end of the run; mean (max) over the held-out trials, open loop from the logged "
+              "force. The figures show the first held-out trial.", "",
+              "| DoF | " + " | ".join(models) + " |", "|---" * (len(models) + 1) + "|"]
+    for dof, d in drift.items():
+        lines.append(f"| {dof} | " + " | ".join(f"{d[m]['mean']:.3f} ({d[m]['max']:.3f}) {d['unit']}"
+                                               for m in models) + " |")
+    if synthetic:
+        lines += ["", "The identification error alone (identified model against the ground-truth model under the "
+                  "same force, mean over the held-out trials):", "", "| DoF | integral LS | gradient | gradient, "
+                  "pooled |", "|---|---|---|---|"]
+        for dof, d in drift.items():
+            g = d["vs_truth_model"]
+            lines.append(f"| {dof} | " + " | ".join(f"{g[m]:.3f} {d['unit']}" for m in models[:3]) + " |")
+    if "surge" in drift:
+        surge = {m: drift["surge"][m]["mean"] for m in models}
+        verdict = "within" if surge["integral LS"] < THESIS_DRIFT_M else "beyond"
+        lines += ["", f"Surge position drift after {summary['heldout_s']:g} s: {surge['integral LS']:.3f} m with "
+                  f"the integral-LS model, {surge['gradient']:.3f} m with the gradient fit (means over the held-out "
+                  f"trials); the thesis saw less than {THESIS_DRIFT_M:.2f} m ({verdict} it)."]
+        if "ground truth" in surge:
+            lines[-1] += (f" Even the ground-truth model drifts ({surge['ground truth']:.3f} m): the synthetic "
+                          "vehicle feels an unlogged disturbance, as the real one feels its umbilical and the water.")
     rejected = [t for t in summary["trials"] if not t["kept"]]
-    cut = [t for t in summary["trials"] if t["kept"] and t["valid_s"] < args.duration_s - 1]
-    lines.append(f"{len(summary['trials']) - len(rejected)} of {len(summary['trials'])} trials kept. "
-                 "Rejected: " + (", ".join(f"{t['name']} ({t['reason']})" for t in rejected) or "none") + ". "
-                 "Kept with segments cut by validation: "
-                 + (", ".join(f"{t['name']} ({t['valid_s']:.0f} s valid)" for t in cut) or "none") + ". "
-                 f"Largest delay found by re-integration: {max(abs(t['delay_s']) for t in summary['trials']):.2f} s.")
-    lines += ["", "Figures: " + ", ".join(summary["figures"]), ""]
+    cut = [t for t in summary["trials"] if t["kept"] and t["valid_s"] < t["duration_s"] - 1]
+    lines += ["", "## Trials", "",
+              f"{len(summary['trials']) - len(rejected)} of {len(summary['trials'])} trials kept. "
+              "Rejected: " + (", ".join(f"{t['name']} ({t['reason']})" for t in rejected) or "none") + ". "
+              "Kept with segments cut by validation: "
+              + (", ".join(f"{t['name']} ({t['valid_s']:.0f} s valid)" for t in cut) or "none") + ". "
+              f"Largest delay found by re-integration: {max(abs(t['delay_s']) for t in summary['trials']):.2f} s.",
+              "", "Figures: " + ", ".join(summary["figures"]), ""]
     return "\n".join(lines)
 
 

@@ -41,3 +41,25 @@ def test_quick_recipe_writes_a_consistent_summary(tmp_path):
     assert all(not t["kept"] or t["valid_s"] < 50 for t in last)
     report = (out / "report.md").read_text()
     assert "table 2" in report and "0.30 m" in report
+
+
+def test_recipe_identifies_a_folder_of_logs_without_truth(tmp_path):
+    from auv_torchrl.identification import synthesize_trials, write_trial_csv
+    logs = tmp_path / "logs"
+    for dof in ("surge", "yaw"):
+        for t in synthesize_trials(dof, 3, seed=2, duration_s=40.0):
+            write_trial_csv(logs / f"{t.name}.csv", t)
+    out = tmp_path / "mine"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    subprocess.run([sys.executable, str(ROOT / "recipes" / "identification.py"), "--logs", str(logs),
+                    "--mass-kg", "55", "--izz-kg-m2", "4.583", "--gd-iterations", "3", "--out", str(out)],
+                   check=True, env=env, cwd=tmp_path, timeout=300)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["source"] == str(logs)
+    assert set(summary["per_dof"]) == {"surge", "yaw"}
+    entry = summary["per_dof"]["surge"]["linear_damping"]
+    assert entry["truth"] is None and entry["integral_ls"]["rel_error"] is None and entry["thesis"] == 10.974
+    assert entry["integral_ls"]["n_trials"] == 2                 # the third log of each DoF is held out
+    assert "ground truth" not in summary["drift_after_heldout"]["surge"]
+    assert {t["name"] for t in summary["trials"]} == {"surge_00", "surge_01", "yaw_00", "yaw_01"}
+    assert (out / "fig17_surge_heldout.png").exists() and (out / "fig19_yaw_heldout.png").exists()
