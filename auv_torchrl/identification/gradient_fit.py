@@ -1,6 +1,6 @@
-"""Gradient fit: damping, added mass and tau_p fitted by backpropagation through simulated
-trajectories of the full coupled model (eq. 4.1 with 4.16), a multi-step prediction loss on
-velocities. The integral-LS estimate (or any ``VehicleParams``) is the starting point.
+"""Gradient fit: damping, added mass and tau_p (optionally quadratic damping) fitted by
+backpropagation through simulated trajectories of the full coupled model (eq. 4.1 with 4.16),
+a multi-step prediction loss on velocities. The integral-LS estimate (or any ``VehicleParams``) is the starting point.
 
 Every trial window is a vehicle of one batch; each group of windows (one trial, or all of them
 pooled) has its own parameter slice, so fitting every trial separately is one optimisation
@@ -72,6 +72,9 @@ def gradient_fit(trials: list[FilteredTrial], segments: list[list[tuple[int, int
     if unknown or not fields:
         raise ValueError(f"fields: expected a non-empty subset of {FITTABLE}, got {tuple(fields)}")
     dt = trials[0].dt_s
+    other = [ft.name for ft in trials if abs(ft.dt_s - dt) > 1e-9 * dt]
+    if other:
+        raise ValueError(f"trials: sampling interval differs from {dt:g} s in {other}; resample them")
     decimate = max(1, int(round(fit_dt_s / dt)))
     steps = max(1, int(round(horizon_s / (dt * decimate))))
     v0, p0, tau, target, group = _windows(trials, segments, steps, max(1, int(round(stride_s / dt))), decimate)
