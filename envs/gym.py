@@ -86,8 +86,14 @@ class LinearCartPoleGymEnv(_TorchBackedEnv):
 
 
 def register() -> None:
-    """Register the gymnasium ids (idempotent)."""
-    for env_id, cls in (("auv_torchrl/MountainCar-v0", "MountainCarGymEnv"),
-                        ("auv_torchrl/LinearCartPole-v0", "LinearCartPoleGymEnv")):
+    """Register every gymnasium id of the project (idempotent). Entry points are strings, so the
+    cable-tracking env (and the AUV model under it) is imported only when it is made."""
+    ids = {
+        "auv_torchrl/MountainCar-v0": (f"{__name__}:MountainCarGymEnv", MAX_EPISODE_STEPS),
+        "auv_torchrl/LinearCartPole-v0": (f"{__name__}:LinearCartPoleGymEnv", MAX_EPISODE_STEPS),
+        # its episodes end inside the env (150 steps, 6.2.1)
+        "auv_torchrl/CableTracking-v0": ("auv_torchrl.envs.cable_tracking.gym:CableTrackingGymEnv", None),
+    }
+    for env_id, (entry_point, max_steps) in ids.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=f"{__name__}:{cls}", max_episode_steps=MAX_EPISODE_STEPS)
+            gymnasium.register(id=env_id, entry_point=entry_point, max_episode_steps=max_steps)

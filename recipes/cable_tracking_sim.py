@@ -27,7 +27,6 @@ from auv_torchrl.modules import ANN, BarycentricInterpolator, GaussianHead, unif
 from auv_torchrl.training.cli import parse_args
 from auv_torchrl.training.learners import OnlineGPOMDP
 from auv_torchrl.training.plots import plot_learning_curves
-from auv_torchrl.training import report
 from auv_torchrl.training.report import AlgoResult, write_results
 from auv_torchrl.training.runner import BatchedRunner, init_streams
 
@@ -190,9 +189,6 @@ def figures(out: Path, results: dict[str, AlgoResult], refs: dict[str, float]) -
 def main(args: Args) -> dict:
     if args.quick:
         args = replace(args, **QUICK)
-    unknown = sorted(set(THESIS) - set(report.ALGOS))
-    if unknown:  # fail before hours of training, not at the summary
-        raise ValueError(f"results: auv_torchrl.training.report.ALGOS does not list {unknown} yet")
     results, refs, what = train(args)
     figs = figures(Path(args.out), results, refs)
     return write_results(args.out, recipe="cable_tracking_sim", seed=args.seed, results=results, references=refs,

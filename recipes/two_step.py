@@ -35,7 +35,7 @@ from auv_torchrl.envs.cable_tracking import LAYOUTS, CableTrackingEnv, RealityGa
 from auv_torchrl.envs.cable_tracking.references import mean_returns, proportional_action, zero_action  # noqa: E402
 from auv_torchrl.modules import GaussianHead, LinearGaussian, QuadraticFeatures  # noqa: E402
 from auv_torchrl.random import BatchedStreams  # noqa: E402
-from auv_torchrl.training import io, report  # noqa: E402
+from auv_torchrl.training import io  # noqa: E402
 from auv_torchrl.training.cli import parse_args  # noqa: E402
 from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC  # noqa: E402
 from auv_torchrl.training.plots import plot_learning_curves  # noqa: E402
@@ -330,9 +330,6 @@ def figures(out: Path, step1_results: dict, real: dict, layouts: dict, args: Arg
 def main(args: Args) -> dict:
     if args.quick:
         args = replace(args, **QUICK)
-    unknown = sorted(set(THESIS) - set(report.ALGOS))
-    if unknown:  # fail before hours of training, not at the summary
-        raise ValueError(f"results: auv_torchrl.training.report.ALGOS does not list {unknown} yet")
     out = Path(args.out)
     results, real, layouts, what = run(args, out)
     figs = figures(out, results, real, layouts, args)

@@ -23,7 +23,9 @@ import numpy as np
 from . import io
 from .stats import CurveSummary, summarize
 
-ALGOS = ("gpomdp", "nac", "qlearning")
+# 6.1, 6.3: gpomdp, nac, qlearning; 6.2: the two GPOMDP approximators; 6.4 step 1: per sub-policy
+ALGOS = ("gpomdp", "nac", "qlearning", "gpomdp_ann", "gpomdp_barycentric",
+         "nac_sway", "nac_yaw", "gpomdp_sway", "gpomdp_yaw")
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """gymnasium front-end of ``CableTrackingEnv`` (one vehicle, float64): ``"auv_torchrl/CableTracking-v0"``.
 
-Registered on ``import auv_torchrl.envs.cable_tracking``; a fresh interpreter can also use the
+Registered on ``import auv_torchrl.envs`` (``envs/gym.py``); a fresh interpreter can also use the
 module-qualified id ``gymnasium.make("auv_torchrl.envs.cable_tracking:auv_torchrl/CableTracking-v0")``.
 Keyword arguments of ``make`` go to ``CableTrackingEnv`` (``layout``, ``reward``, ``reality_gap``, ...).
 The env truncates its own episodes (150 steps), so no ``TimeLimit`` is added. ``info`` carries the
@@ -15,8 +15,6 @@ import torch
 from gymnasium import spaces
 
 from .env import OBS_BOUNDS, CableTrackingEnv
-
-ENV_ID = "auv_torchrl/CableTracking-v0"
 
 
 class CableTrackingGymEnv(gymnasium.Env):
@@ -53,9 +51,3 @@ class CableTrackingGymEnv(gymnasium.Env):
     def _info(td) -> dict:
         return {"reward_sway": float(td["reward_sway"]), "reward_yaw": float(td["reward_yaw"]),
                 "cable_visible": bool(td["cable_visible"])}
-
-
-def register() -> None:
-    """Register ``"auv_torchrl/CableTracking-v0"`` (idempotent)."""
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point=f"{__name__}:CableTrackingGymEnv")
