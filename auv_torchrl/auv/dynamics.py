@@ -82,12 +82,9 @@ def constants(p, batch_ndim: int) -> dict:
     added = p["added_mass"].unbind(-1)
     inertia = p["inertia_kg_m2"].unbind(-1)
     xb, yb, zb = p["center_of_buoyancy_m"].unbind(-1)
-    quad = p["quadratic_damping"]
-    # zero quadratic damping that no gradient asks for (table 2) costs three passes per stage
-    needed = (torch.is_grad_enabled() and quad.requires_grad) or bool(quad.any())
     return {"m": p["mass_kg"], "added": added, "rot": tuple(i + a for i, a in zip(inertia, added[3:])),
             "net": p["mass_kg"] * g - buoy, "bx": buoy * xb, "by": buoy * yb, "bz": buoy * zb,
-            "lin": col(p["linear_damping"]), "quad": col(quad) if needed else None, "tau_p": col(p["tau_p"]),
+            "lin": col(p["linear_damping"]), "quad": col(p["quadratic_damping"]), "tau_p": col(p["tau_p"]),
             "inv_mass": col(1.0 / mass_diag(p))}
 
 
@@ -147,7 +144,7 @@ def as_column(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 def damping_cm(vel: torch.Tensor, c) -> torch.Tensor:
     """D(v) v with the diagonal D of eq. 4.11, component-major [6, ...]."""
-    return (c["lin"] if c["quad"] is None else c["lin"] + c["quad"] * vel.abs()) * vel
+    return (c["lin"] + c["quad"] * vel.abs()) * vel
 
 
 def derivative_cm(vel: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, c, current_world=None):

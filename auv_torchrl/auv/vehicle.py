@@ -34,7 +34,9 @@ def _check(name: str, x: torch.Tensor, last: int = 6) -> None:
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
     if x.shape[-1:] != (last,):
         raise ValueError(f"{name}: expected shape [..., {last}], got {list(x.shape)}")
-    if not torch.isfinite(x).all():
+    # reading the values back to Python would split a torch.compile'd graph: a compiled caller
+    # (e.g. an env's step) checks its inputs itself
+    if not torch.compiler.is_compiling() and not torch.isfinite(x).all():
         raise ValueError(f"{name}: contains NaN or inf")
 
 
