@@ -10,6 +10,9 @@ OUT ?= results
 
 .PHONY: setup test demo bench clean
 
+# The thesis's experiments, chapter 4 then chapter 6; two_step (6.4) is the main result.
+RECIPES := identification mountain_car cable_tracking_sim cartpole two_step
+
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet torch==2.13.0
@@ -20,6 +23,13 @@ setup: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -n 2 -q
+
+# PRESET=quick (default): every recipe's under-a-minute preset; PRESET=full: the thesis's scale.
+demo: $(STAMP)
+	@for r in $(RECIPES); do \
+		echo "== recipes/$$r.py ($(PRESET)) -> $(OUT)/$$r"; \
+		$(PY) recipes/$$r.py $(if $(filter quick,$(PRESET)),--quick,) --out $(OUT)/$$r || exit 1; \
+	done
 
 bench: $(STAMP)
 	$(PY) benchmarks/throughput.py --out benchmarks/results
