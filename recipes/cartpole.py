@@ -18,7 +18,6 @@ neither learner improved much within 1000 episodes at the thesis's settings.)
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -108,11 +107,18 @@ def main(args: Args) -> dict:
     for name, learner in learners.items():
         runner = BatchedRunner(RowwiseCartPole(env), learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
                                metric="return", compile=args.compile and name == "gpomdp")
-        t0 = time.perf_counter()
         res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
                          resume=args.resume, progress=name if args.progress else False)
-        walls[name] = (time.perf_counter() - t0, res.steps)
-        results[name] = AlgoResult(res.curves.numpy(), "return per episode", False, *THESIS[name])
+        walls[name] = (runner.wall_s, res.steps)
+        K = learner.ops.policy.K.detach()[:, 0]
+        notes = (f"final K, median over runs: {[round(v, 1) for v in K.median(0).values.tolist()]} "
+                 f"(LQR K* {[round(v, 1) for v in k_lqr.tolist()]})")
+        if name == "nac":  # how often the angle test let the actor move (Algorithm 10)
+            frac = (learner.stepped.double() / runner.step_count).median().item()
+            notes += (f"; the actor stepped on {frac:.0%} of transitions (median over runs): forgetting by beta "
+                      f"scales A and b alike, so w = A^-1 b survives it and the next angle test tends to pass "
+                      f"again")
+        results[name] = AlgoResult(res.curves.numpy(), "return per episode", False, *THESIS[name], notes=notes)
 
     sums = {k: r.summary for k, r in results.items()}
     figs = [plot_learning_curves(out / "fig40_gpomdp.png", {"gpomdp": sums["gpomdp"]}, references=refs,
@@ -128,8 +134,7 @@ def main(args: Args) -> dict:
             f"LSTD-Q(lambda) (lambda {args.nac_lmbda}, alpha {args.nac_alpha}, gamma {args.nac_gamma}, beta "
             f"{args.nac_beta}, epsilon {args.nac_epsilon:.5f} rad, 11 quadratic critic features) in "
             f"{walls['nac'][0]:.0f} s ({walls['nac'][1]} batched steps). Env: eq. 6.4, Q = diag(1.25, 1, 12, 0.25), "
-            f"R = 0.01, actions clipped to [-1, 1], starts U(-0.05, 0.05)^4, 200-step cap (SPEC 2.2). Wall times "
-            f"include a resumed run's remainder only.")
+            f"R = 0.01, actions clipped to [-1, 1], starts U(-0.05, 0.05)^4, 200-step cap (SPEC 2.2).")
     return write_results(out, recipe="cartpole", seed=args.seed, results=results, references=refs,
                          title="Cart-pole (thesis 6.3): GPOMDP vs NAC", what_was_run=what,
                          optimum=("LQR optimum", lqr), figures=[str(f) for f in figs])
