@@ -104,11 +104,12 @@ def main() -> None:
         for compiled in modes:
             if compiled and case.startswith("nac"):
                 continue  # NAC's batched solve gains nothing from compilation
+            # QL tables are 81000 cells per run: N = 1000 runs would need gigabytes, so QL stops at 100
             rates = {n: throughput(case, n, max(32, args.steps // (1 + n // 100)), args.repeats, compiled)
-                     for n in args.runs}
+                     for n in args.runs if not (case.startswith("qlearning") and n > 100)}
             rows.append({"case": case, "compiled": compiled, "run_steps_per_s": rates})
             print(f"{case:24s} {'compiled' if compiled else 'eager':8s} "
-                  + " ".join(f"{rates[n]:12.0f}" for n in args.runs), flush=True)
+                  + " ".join(f"{rates[n]:12.0f}" if n in rates else f"{'-':>12s}" for n in args.runs), flush=True)
     result = {"machine": platform.processor() or platform.machine(), "torch": torch.__version__,
               "threads": torch.get_num_threads(), "throughput": rows}
     if args.recipes:
