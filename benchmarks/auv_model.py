@@ -25,7 +25,7 @@ import torch
 from tensordict import TensorDict
 
 from auv_torchrl.auv import AUV, STATE_KEYS
-from auv_torchrl.training.io import write_json
+from auv_torchrl.io import write_json
 
 DT_S = 0.1
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3

@@ -23,7 +23,7 @@ import torch
 
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv, RealityGap
 from auv_torchrl.envs.cable_tracking.env import START_UNIFORMS
-from auv_torchrl.training.io import write_json
+from auv_torchrl.io import write_json
 from throughput import _best  # benchmarks/throughput.py: interleaved best-of timing
 
 POOL = 64  # pre-drawn action batches, cycled

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from auv_torchrl.envs import CartPoleEnv, MountainCarEnv
-from auv_torchrl.training.io import write_json
+from auv_torchrl.io import write_json
 
 CHUNK = 50  # steps between clock reads
 POOL = 256  # pre-drawn action (and start) batches, cycled

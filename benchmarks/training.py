@@ -27,10 +27,9 @@ import torch
 from auv_torchrl.envs.cartpole import CartPoleEnv
 from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
 from auv_torchrl.modules import ANN, LinearGaussian, QuadraticFeatures, SoftmaxHead
-from auv_torchrl.training.io import write_json
+from auv_torchrl.io import write_json
 from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC, OnlineQLearning
 from auv_torchrl.training.runner import BatchedRunner, init_streams
-from auv_torchrl.training.tasks import RowwiseCartPole
 from auv_torchrl.value import QLearning
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +47,7 @@ def _runner(case: str, n: int, compile: bool) -> BatchedRunner:
     learner = (OnlineGPOMDP(policy, 0.9, 0.01) if case == "gpomdp/cartpole" else
                OnlineNAC(policy, QuadraticFeatures(4), lmbda=0.8, alpha=0.01, gamma=0.95, beta=0.9,
                          epsilon=math.pi / 180))
-    return BatchedRunner(RowwiseCartPole(CartPoleEnv()), learner, runs=n, episodes=10_000, metric="return",
+    return BatchedRunner(CartPoleEnv(), learner, runs=n, episodes=10_000, metric="return",
                          compile=compile)
 
 

@@ -99,10 +99,11 @@ class CartPoleEnv(EpisodicEnv):
         Returns ``(next_state [..., 4], reward [..., 1], terminated [..., 1])``.
         """
         a = action.to(state.dtype).clamp(-self.action_max, self.action_max)
-        z = torch.cat([state, a], -1)
-        out = z @ self._G
-        next_state = out[..., :4]
-        reward = (out[..., 4:] * z) @ self._ones
-        # p and theta are coordinates 0 and 2
-        terminated = (next_state[..., ::2].abs() > self._bounds).any(-1, keepdim=True)
+        # per-row broadcast products and sums, not matmuls: BLAS rounds a matmul differently for
+        # different batch sizes, and run r's numbers must not depend on how many runs share the batch
+        x = state.unsqueeze(-2)
+        next_state = (x * self.A).sum(-1) + a * self.B
+        reward = -((x.mT * self.Q).sum(-2) * state).sum(-1, keepdim=True) - self.R * a * a
+        terminated = ((next_state[..., 0].abs() > self.p_max)
+                      | (next_state[..., 2].abs() > self.theta_max)).unsqueeze(-1)
         return next_state, reward, terminated

@@ -31,7 +31,6 @@ from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, write_results
 from auv_torchrl.training.runner import BatchedRunner, init_streams
-from auv_torchrl.training.tasks import RowwiseCartPole
 
 
 @dataclass
@@ -105,7 +104,7 @@ def main(args: Args) -> dict:
     }
     results, walls = {}, {}
     for name, learner in learners.items():
-        runner = BatchedRunner(RowwiseCartPole(env), learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
+        runner = BatchedRunner(env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
                                metric="return", compile=args.compile and name == "gpomdp")
         res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
                          resume=args.resume, progress=name if args.progress else False)

@@ -38,7 +38,7 @@ from auv_torchrl.auv import DOFS, VehicleParams, rollout_body_forces  # noqa: E4
 from auv_torchrl.identification import (aggregate, filter_trial, gradient_fit, identify,  # noqa: E402
                                         read_trial_csv, synthesize_trials, write_trial_csv)
 from auv_torchrl.training.cli import parse_args  # noqa: E402
-from auv_torchrl.training.io import save_figure, write_json, write_text  # noqa: E402
+from auv_torchrl.io import save_figure, write_json, write_text  # noqa: E402
 
 
 @dataclass

@@ -35,7 +35,7 @@ from auv_torchrl.envs.cable_tracking import LAYOUTS, CableTrackingEnv, RealityGa
 from auv_torchrl.envs.cable_tracking.references import mean_returns, proportional_action, zero_action  # noqa: E402
 from auv_torchrl.modules import GaussianHead, LinearGaussian, QuadraticFeatures  # noqa: E402
 from auv_torchrl.random import BatchedStreams  # noqa: E402
-from auv_torchrl.training import io  # noqa: E402
+from auv_torchrl import io  # noqa: E402
 from auv_torchrl.training.cli import parse_args  # noqa: E402
 from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC  # noqa: E402
 from auv_torchrl.training.plots import plot_learning_curves  # noqa: E402

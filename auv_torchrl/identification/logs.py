@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..training.io import write_text
+from ..io import write_text
 from .trials import Trial
 
 POSE_COLUMNS = ("x_m", "y_m", "z_m", "roll_rad", "pitch_rad", "yaw_rad")

@@ -1,8 +1,8 @@
 """Training layer: N independent runs as one batch (``runner``), online learners (``learners``),
-batch-invariant tasks (``tasks``), statistics with 95% Student-t intervals (``stats``), figures
-(``plots``), reports (``report``), a dataclass CLI (``cli``) and atomic result files (``io``).
+statistics with 95% Student-t intervals (``stats``), figures (``plots``), reports (``report``) and
+a dataclass CLI (``cli``). Result files are written by ``auv_torchrl.io`` (atomic).
 
-Names are imported lazily so that ``auv_torchrl.training.io`` stays light for its other users.
+Names are imported lazily: importing the package costs nothing until a name is used.
 """
 
 import importlib
@@ -10,7 +10,7 @@ import importlib
 _EXPORTS = {
     "BatchedRunner": "runner", "RunResult": "runner", "init_streams": "runner",
     "OnlineGPOMDP": "learners", "OnlineNAC": "learners", "OnlineQLearning": "learners",
-    "RowwiseCartPole": "tasks", "mean_ci": "stats", "summarize": "stats", "convergence_episode": "stats",
+    "mean_ci": "stats", "summarize": "stats", "convergence_episode": "stats",
     "plot_learning_curves": "plots", "AlgoResult": "report", "write_results": "report", "parse_args": "cli",
 }
 __all__ = list(_EXPORTS)

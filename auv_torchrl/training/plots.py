@@ -13,7 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .io import save_figure  # noqa: E402
+from ..io import save_figure  # noqa: E402
 from .stats import CurveSummary  # noqa: E402
 
 

@@ -20,7 +20,7 @@ from typing import Mapping
 
 import numpy as np
 
-from . import io
+from .. import io
 from .stats import CurveSummary, summarize
 
 # 6.1, 6.3: gpomdp, nac, qlearning; 6.2: the two GPOMDP approximators; 6.4 step 1: per sub-policy

@@ -29,7 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..random import BatchedStreams
-from .io import save_torch
+from ..io import save_torch
 
 METRICS = ("steps", "return")
 

@@ -65,3 +65,16 @@ def test_start_half_width_per_coordinate():
     half = torch.tensor([0.1, 0.2, 0.3, 0.4], dtype=torch.float64)
     x = CartPoleEnv(batch_size=(2000,), start_half_width=half, dtype=torch.float64, seed=0).reset()["observation"]
     assert (x.abs() < half).all() and (x.abs().amax(0) > 0.99 * half).all()
+
+
+def test_transition_is_batch_size_invariant():
+    """Run r's step is bitwise the same alone or among others (no batch-size-dependent rounding)."""
+    for dtype in (torch.float32, torch.float64):
+        env = CartPoleEnv(dtype=dtype)
+        g = torch.Generator().manual_seed(0)
+        x = (torch.randn(64, 4, generator=g) * 0.3).to(dtype)
+        a = torch.randn(64, 1, generator=g).to(dtype)
+        rows = [torch.cat(t) for t in zip(*(env.transition(x[i:i + 1], a[i:i + 1]) for i in range(64)))]
+        for n in (2, 3, 5, 64):
+            for whole, row in zip(env.transition(x[:n], a[:n]), rows):
+                assert torch.equal(whole, row[:n])

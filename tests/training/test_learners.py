@@ -14,7 +14,6 @@ from auv_torchrl.objectives.gpomdp import GPOMDPLoss
 from auv_torchrl.objectives.nac import LSTDQ, NACLoss
 from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC, OnlineQLearning, _CholeskyLSTDQ, softmax_ann_score
 from auv_torchrl.training.runner import BatchedRunner, init_streams
-from auv_torchrl.training.tasks import RowwiseCartPole
 from auv_torchrl.value import QLearning
 
 NAC_KW = dict(lmbda=0.8, alpha=0.01, gamma=0.95, beta=0.9, epsilon=math.pi / 180)
@@ -108,7 +107,7 @@ def _runner(kind, runs, first_run=0, episodes=8):
     else:
         ql = QLearning(batch_shape=(runs,), streams=init_streams(runs, 0, first_run, block=81000))
         learner, env, metric = OnlineQLearning(ql), MountainCarEnv(), "steps"
-    return BatchedRunner(RowwiseCartPole(env) if kind == "nac" else env, learner, runs=runs, episodes=episodes,
+    return BatchedRunner(env, learner, runs=runs, episodes=episodes,
                          seed=3, first_run=first_run, metric=metric,
                          envs=3 if kind == "qlearning" else 1, block=32)
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from auv_torchrl.training import io
+from auv_torchrl import io
  
 
 
