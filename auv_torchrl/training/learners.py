@@ -115,23 +115,6 @@ class OnlineGPOMDP:
             z.copy_(s)
 
 
-class _CholeskyLSTDQ(LSTDQ):
-    """``LSTDQ`` whose regularised solve goes through the normal equations
-    ``(A^T A + rho I) tau = A^T b`` (Cholesky, float64): the same Tikhonov solution as the stacked
-    least squares (to ~1e-5 relative at ridge 1e-10), 4x faster for batched 15 x 15 systems, so the
-    100-run cart-pole NAC fits the 5-minute budget. Finite for any finite A (rho > 0)."""
-
-    def solve(self) -> tuple[torch.Tensor, torch.Tensor]:
-        A, b = self.A.double(), self.b.double()
-        D = A.shape[-1]
-        rho = self.ridge * A.square().sum((-2, -1)) / D + torch.finfo(torch.float64).tiny
-        At = A.mT
-        normal = At @ A + rho[..., None, None] * torch.eye(D, dtype=A.dtype)
-        chol, _ = torch.linalg.cholesky_ex(normal)
-        tau = torch.cholesky_solve(At @ b.unsqueeze(-1), chol).squeeze(-1).to(self.z.dtype)
-        return tau[..., :self.n_critic], tau[..., self.n_critic:]
-
-
 class OnlineNAC:
     """Algorithm 10 (NAC with LSTD-Q(lambda), eqs. 2.49-2.53) after every transition: the
     critic statistics of ``LSTDQ`` with phi = ``features`` of the state; the actor steps
@@ -151,8 +134,8 @@ class OnlineNAC:
         self.features, self.alpha = features, float(alpha)
         B = torch.Size(policy.batch_shape)
         n_actor = sum(p[(0,) * len(B)].numel() for p in self.ops.params)
-        self.lstdq = _CholeskyLSTDQ(features.out_features, n_actor, B, lmbda, gamma, beta, epsilon,
-                                    dtype=self.ops.params[0].dtype)
+        self.lstdq = LSTDQ(features.out_features, n_actor, B, lmbda, gamma, beta, epsilon,
+                           dtype=self.ops.params[0].dtype)
         self.episode_ended = torch.zeros(B, dtype=torch.bool)
         self.stepped = torch.zeros(B, dtype=torch.long)  # actor steps taken per run (diagnostic)
 

@@ -11,8 +11,8 @@ from auv_torchrl.envs.cartpole import CartPoleEnv
 from auv_torchrl.envs.mountain_car import MountainCarEnv
 from auv_torchrl.modules import ANN, LinearGaussian, PolicyActor, QuadraticFeatures, SoftmaxHead
 from auv_torchrl.objectives.gpomdp import GPOMDPLoss
-from auv_torchrl.objectives.nac import LSTDQ, NACLoss
-from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC, OnlineQLearning, _CholeskyLSTDQ, softmax_ann_score
+from auv_torchrl.objectives.nac import NACLoss
+from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC, OnlineQLearning, softmax_ann_score
 from auv_torchrl.training.runner import BatchedRunner, init_streams
 from auv_torchrl.value import QLearning
 
@@ -59,19 +59,6 @@ def test_online_gpomdp_equals_the_loss_online_step(make, env):
         for p, q in zip(ours.parameters(), theirs.parameters()):
             torch.testing.assert_close(p, q)
         obs = nxt
-
-
-def test_cholesky_solve_matches_the_lstsq_solve():
-    g = torch.Generator().manual_seed(1)
-    a, b = _CholeskyLSTDQ(11, 4, (6,), dtype=torch.float64), LSTDQ(11, 4, (6,), dtype=torch.float64)
-    for m in (a, b):
-        m.A.copy_(torch.randn(6, 15, 15, generator=g) + 4 * torch.eye(15))
-        m.b.copy_(torch.randn(6, 15, generator=g))
-        g.manual_seed(1)
-    for x, y in zip(a.solve(), b.solve()):
-        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-8)
-    a.A.zero_()
-    assert all(torch.isfinite(t).all() and (t == 0).all() for t in a.solve())  # singular A: finite, tau = 0
 
 
 def test_online_nac_follows_the_nac_loss():
