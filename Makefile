@@ -31,8 +31,10 @@ demo: $(STAMP)
 		$(PY) recipes/$$r.py $(if $(filter quick,$(PRESET)),--quick,) --out $(OUT)/$$r || exit 1; \
 	done
 
+# Printed tables + JSON in benchmarks/results/ (one thread: compare ratios within one run).
 bench: $(STAMP)
-	$(PY) benchmarks/throughput.py --out benchmarks/results
+	for b in throughput auv_model cable_tracking; do OMP_NUM_THREADS=1 $(PY) benchmarks/$$b.py --out benchmarks/results || exit 1; done
+	OMP_NUM_THREADS=1 $(PY) benchmarks/training.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
