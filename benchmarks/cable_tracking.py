@@ -24,7 +24,7 @@ import torch
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv, RealityGap
 from auv_torchrl.envs.cable_tracking.env import START_UNIFORMS
 from auv_torchrl.io import write_json
-from throughput import _best  # benchmarks/throughput.py: interleaved best-of timing
+from throughput import _best, torchrl_stepper  # benchmarks/throughput.py: interleaved best-of timing, TorchRL stepping
 
 POOL = 64  # pre-drawn action batches, cycled
 
@@ -35,15 +35,7 @@ def _actions(n: int) -> torch.Tensor:
 
 def torchrl_path(n: int, gap: bool):
     env = CableTrackingEnv(batch_size=(n,), seed=0, reality_gap=RealityGap() if gap else None)
-    actions, td, k = _actions(n), env.reset(), 0
-
-    def step():
-        nonlocal td, k
-        td.set("action", actions[k % POOL])
-        _, td = env.step_and_maybe_reset(td)
-        k += 1
-
-    return step
+    return torchrl_stepper(env, _actions(n))
 
 
 def raw_path(n: int, gap: bool, compiled: bool = False):

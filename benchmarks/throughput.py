@@ -61,19 +61,23 @@ def _random_actions(env, count: int):
     return torch.rand(count, *env.batch_size, 1, generator=g) * 2 - 1
 
 
-def ours_torchrl(cls, n: int):
-    env = cls(batch_size=(n,), seed=0)
-    actions = _random_actions(env, POOL)
-    td = env.reset()
-    k = 0
+def torchrl_stepper(env, actions: torch.Tensor):
+    """One TorchRL step (``step_and_maybe_reset``: step, step_mdp, partial resets) per call,
+    cycling through the pre-drawn ``actions`` ``[pool, *batch, ...]``."""
+    td, k = env.reset(), 0
 
     def step():
         nonlocal td, k
-        td.set("action", actions[k % POOL])
+        td.set("action", actions[k % len(actions)])
         _, td = env.step_and_maybe_reset(td)
         k += 1
 
     return step
+
+
+def ours_torchrl(cls, n: int):
+    env = cls(batch_size=(n,), seed=0)
+    return torchrl_stepper(env, _random_actions(env, POOL))
 
 
 def ours_raw(cls, n: int):
