@@ -1,0 +1,28 @@
+"""benchmarks/auv_model.py and benchmarks/training.py run end to end on tiny budgets and write their
+JSON (no timing asserted: speed is measured in benchmarks/, never in a test)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _run(*args):
+    subprocess.run([sys.executable, *map(str, args)], check=True, capture_output=True, text=True)
+
+
+def test_auv_model_benchmark_smoke(tmp_path):
+    _run(BENCH / "auv_model.py", "--out", tmp_path, "--repeats", 1, "--sim-s", 0.5)
+    rows = json.loads((tmp_path / "auv_model.json").read_text())["rows"]
+    assert {r["vehicles"] for r in rows} == {1, 100, 10_000}
+    assert all(r["periods"] == 5 and r["vehicle_steps_per_s"] > 0 for r in rows)
+
+
+def test_training_benchmark_smoke(tmp_path):
+    out = tmp_path / "training.json"
+    _run(BENCH / "training.py", "--runs", 1, 2, "--steps", 8, "--repeats", 1, "--out", out)
+    cases = json.loads(out.read_text())["throughput"]
+    assert {"gpomdp/mountain_car", "gpomdp/cartpole", "nac/cartpole"} <= {c["case"] for c in cases}
+    assert all(set(c["run_steps_per_s"]) == {"1", "2"} and min(c["run_steps_per_s"].values()) > 0 for c in cases)
