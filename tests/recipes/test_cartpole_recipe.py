@@ -1,25 +1,14 @@
 """Smoke test of recipes/cartpole.py with a tiny budget: every output file, the summary schema."""
 
-import importlib
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "cartpole.py"
-KEYS = {"recipe", "runs", "episodes", "seed", "results", "references", "thesis"}
-ALGO_KEYS = {"metric", "final_mean", "final_ci95", "episodes_to_converge", "curve_mean"}
 
-
-def _recipe():
-    sys.path.insert(0, str(RECIPE.parent))  # recipes/ is a folder of scripts, not a package
-    return importlib.import_module("cartpole")
-
-
-def test_tiny_run_writes_every_output(tmp_path):
-    cp = _recipe()
+def test_tiny_run_writes_every_output(tmp_path, load_recipe, summary_schema):
+    KEYS, ALGO_KEYS = summary_schema
+    cp = load_recipe("cartpole")
     args = cp.parse_args(cp.Args, ["--runs", "3", "--episodes", "5", "--seed", "2", "--out", str(tmp_path),
                                    "--reference-starts", "500", "--no-progress"])
     summary = cp.main(args)
@@ -42,8 +31,8 @@ def test_tiny_run_writes_every_output(tmp_path):
     assert "| gpomdp |" in md and "| nac |" in md and "LQR optimum" in md
 
 
-def test_cli_help_lists_field_docstrings(capsys):
-    cp = _recipe()
+def test_cli_help_lists_field_docstrings(capsys, load_recipe):
+    cp = load_recipe("cartpole")
     with pytest.raises(SystemExit):
         cp.parse_args(cp.Args, ["--help"])
     assert "NAC forgetting factor of z, A, b" in capsys.readouterr().out

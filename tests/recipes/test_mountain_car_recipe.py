@@ -1,24 +1,13 @@
 """Smoke test of recipes/mountain_car.py with a tiny budget: every output file, the summary schema."""
 
-import importlib
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 
-RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "mountain_car.py"
-KEYS = {"recipe", "runs", "episodes", "seed", "results", "references", "thesis"}
-ALGO_KEYS = {"metric", "final_mean", "final_ci95", "episodes_to_converge", "curve_mean"}
 
-
-def _recipe():
-    sys.path.insert(0, str(RECIPE.parent))  # recipes/ is a folder of scripts, not a package
-    return importlib.import_module("mountain_car")
-
-
-def test_tiny_run_writes_every_output(tmp_path):
-    mc = _recipe()
+def test_tiny_run_writes_every_output(tmp_path, load_recipe, summary_schema):
+    KEYS, ALGO_KEYS = summary_schema
+    mc = load_recipe("mountain_car")
     args = mc.Args(runs=2, episodes=6, ql_runs=1, ql_envs=3, ql_episodes=9, reference_starts=200, vi_grid=41,
                    greedy_episodes=10, seed=1, out=str(tmp_path), compile=False, progress=False)
     summary = mc.main(args)
@@ -42,8 +31,8 @@ def test_tiny_run_writes_every_output(tmp_path):
     assert "| gpomdp |" in md and "| qlearning |" in md and "greedy policy (no exploration)" in md
 
 
-def test_resume_of_a_finished_run_reproduces_it(tmp_path):
-    mc = _recipe()
+def test_resume_of_a_finished_run_reproduces_it(tmp_path, load_recipe):
+    mc = load_recipe("mountain_car")
     args = mc.Args(runs=2, episodes=4, ql_runs=1, ql_envs=2, ql_episodes=4, reference_starts=200, vi_grid=41,
                    greedy_episodes=4, out=str(tmp_path), compile=False, progress=False)
     first = mc.main(args)
