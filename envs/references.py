@@ -128,26 +128,32 @@ def mountain_car_optimal_steps(n: int = 100_000, seed: int = 0, n_grid: int = 30
     return _monte_carlo(_mountain_car(), vi.policy, "steps", n, seed)
 
 
-def cartpole_lqr(env: CartPoleEnv | None = None):
+def cartpole_lqr(env: CartPoleEnv | None = None, gamma: float = 1.0):
     """Discrete LQR of eq. 6.4 with the env's Q, R: returns ``(K [4], P [4, 4])``, ``a = K x``.
 
     ``P`` solves the discrete algebraic Riccati equation (``scipy.linalg.solve_discrete_are``),
-    ``K = -(R + B^T P B)^-1 B^T P A``.
+    ``K = -(R + B^T P B)^-1 B^T P A``. With ``gamma < 1`` it is the optimum of the gamma-discounted
+    cost (the Riccati equation of sqrt(gamma) A, sqrt(gamma) B): what a learner that discounts by
+    gamma, such as NAC with gamma = 0.95 (6.3.3), converges to.
     """
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"gamma: expected a discount in (0, 1], got {gamma}")
     env = CartPoleEnv(dtype=torch.float64) if env is None else env
     A = env.A.double().cpu().numpy()
     B = env.B.double().cpu().numpy()[:, None]
     Q = env.Q.double().cpu().numpy()
     R = np.array([[env.R]])
-    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    P = scipy.linalg.solve_discrete_are(np.sqrt(gamma) * A, np.sqrt(gamma) * B, Q, R)
+    K = -np.linalg.solve(R + gamma * B.T @ P @ B, gamma * B.T @ P @ A)
     return K[0], P
 
 
-def cartpole_lqr_return(n: int = 100_000, seed: int = 0, env: CartPoleEnv | None = None) -> Estimate:
-    """Mean return of ``a = clip(K x)`` (K from ``cartpole_lqr``) over the env's start law and horizon."""
+def cartpole_lqr_return(n: int = 100_000, seed: int = 0, env: CartPoleEnv | None = None,
+                        gamma: float = 1.0) -> Estimate:
+    """Mean (undiscounted) return of ``a = clip(K x)`` (K from ``cartpole_lqr(env, gamma)``) over the
+    env's start law and horizon."""
     env = CartPoleEnv(dtype=torch.float64) if env is None else env
-    K = torch.as_tensor(cartpole_lqr(env)[0], dtype=env.dtype, device=env.device)
+    K = torch.as_tensor(cartpole_lqr(env, gamma)[0], dtype=env.dtype, device=env.device)
     return _monte_carlo(env, lambda s, g: s @ K[:, None], "return", n, seed)
 
 

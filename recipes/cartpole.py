@@ -87,7 +87,9 @@ def main(args: Args) -> dict:
     out = Path(args.out)
     env = CartPoleEnv(max_steps=200)
     lqr = references.cartpole_lqr_return(args.reference_starts, args.seed).mean
-    refs = {"LQR optimum": lqr}
+    # NAC discounts by gamma (6.3.3): the optimum of that discounted cost, scored on this metric
+    discounted = references.cartpole_lqr_return(args.reference_starts, args.seed, gamma=args.nac_gamma).mean
+    refs = {"LQR optimum": lqr, f"LQR for gamma {args.nac_gamma} (NAC's target)": discounted}
 
     k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
 

@@ -3,6 +3,8 @@
 import math
 
 import numpy as np
+import pytest
+import scipy.linalg
 import torch
 from tensordict.nn import TensorDictModule
 
@@ -31,6 +33,24 @@ def test_lqr_gain_against_riccati_recursion():
     residual = A.T @ P @ A - P + Q - A.T @ P @ B @ np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     assert np.abs(residual).max() < 1e-8 * np.abs(P).max()
     assert np.abs(np.linalg.eigvals(A + B @ K[None])).max() < 1
+
+
+def test_discounted_lqr_gain_is_a_policy_iteration_fixed_point():
+    """K_gamma evaluated by the discounted Lyapunov equation M = W + gamma F^T M F (F = A + B K) is
+    its own greedy improvement, -(R + gamma B^T M B)^-1 gamma B^T M A; gamma = 1 is the plain LQR."""
+    env = CartPoleEnv(dtype=torch.float64)
+    A, B, Q, R = env.A.numpy(), env.B.numpy()[:, None], env.Q.numpy(), np.array([[env.R]])
+    np.testing.assert_allclose(ref.cartpole_lqr(env, gamma=1.0)[0], ref.cartpole_lqr(env)[0])
+    for gamma in (0.95, 0.99):
+        K, _ = ref.cartpole_lqr(env, gamma=gamma)
+        F = A + B @ K[None]
+        M = scipy.linalg.solve_discrete_lyapunov(np.sqrt(gamma) * F.T, Q + R * np.outer(K, K))
+        improved = -np.linalg.solve(R + gamma * B.T @ M @ B, gamma * B.T @ M @ A)[0]
+        np.testing.assert_allclose(improved, K, rtol=1e-6)
+    # the discounted optimum is a different, weaker controller (6.3.3's gamma = 0.95)
+    assert abs(ref.cartpole_lqr(env, gamma=0.95)[0][0]) < 0.5 * abs(ref.cartpole_lqr(env)[0][0])
+    with pytest.raises(ValueError, match="gamma"):
+        ref.cartpole_lqr(env, gamma=0.0)
 
 
 def _closed_loop_cost(env, K, horizon):

@@ -25,6 +25,8 @@ def test_tiny_run_writes_every_output(tmp_path, load_recipe, summary_schema):
         assert c.shape == (3, 5) and np.all(c < 0)  # every reward is a negative quadratic cost
         assert got["final_mean"] == pytest.approx(c[:, -1].mean())  # last 10% of 5 episodes: the last one
     assert -3.0 < summary["references"]["LQR optimum"] < 0.0  # a stabilising gain's return (SPEC 2.2: ~ -1.94)
+    # the gamma-discounted optimum scores worse on the undiscounted return (same starts)
+    assert summary["references"]["LQR for gamma 0.95 (NAC's target)"] < summary["references"]["LQR optimum"]
     assert summary["thesis"] == {"gpomdp": {"final_mean": -3.0, "episodes_to_converge": 1e3},
                                  "nac": {"final_mean": -1.0, "episodes_to_converge": 8e2}}
     md = (tmp_path / "report.md").read_text()
