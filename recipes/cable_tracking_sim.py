@@ -88,13 +88,12 @@ class RunnerTask:
 
 
 class Observed:
-    """A runner learner acting on the observation part of the task's state, with one exploration
-    uniform per action dimension (a_sway, a_yaw)."""
-
-    n_uniforms = 2
+    """A runner learner acting on the observation part of the task's state (its exploration uniforms
+    are the learner's: one per action dimension, a_sway and a_yaw)."""
 
     def __init__(self, learner):
         self.learner = learner
+        self.n_uniforms = learner.n_uniforms
 
     def act(self, state, u):
         return self.learner.act(CableTrackingEnv.observation(state), u)

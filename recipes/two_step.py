@@ -113,10 +113,12 @@ class SubPolicyLearners:
     dTheta/dt) with ``reward_yaw`` (6.4.2, 6.4.3), on the env's state vector; records each DoF's
     return per episode (``curves[dof]`` ``[runs, episodes]``). One env per run."""
 
-    n_uniforms = 2
-
     def __init__(self, sway, yaw, runs: int, episodes: int):
         self.learners = {"sway": sway, "yaw": yaw}
+        # each sub-learner's exploration uniforms, side by side in the runner's draw
+        widths = [self.learners[d].n_uniforms for d in DOFS]
+        self._u_slices = dict(zip(DOFS, (slice(sum(widths[:i]), sum(widths[:i + 1])) for i in range(len(DOFS)))))
+        self.n_uniforms = sum(widths)
         self.episodes = episodes
         self.returns = torch.zeros(runs, 2, dtype=torch.float64)
         self._curves = torch.full((runs, 2, episodes + 1), float("nan"), dtype=torch.float64)
@@ -133,7 +135,7 @@ class SubPolicyLearners:
 
     def act(self, state, u):
         obs = self.observations(state)
-        return torch.cat([self.learners[d].act(obs[d], u[..., i:i + 1]) for i, d in enumerate(DOFS)], -1)
+        return torch.cat([self.learners[d].act(obs[d], u[..., self._u_slices[d]]) for d in DOFS], -1)
 
     def update(self, state, action, reward, next_state, terminated, done, active):
         obs, nxt = self.observations(state), self.observations(next_state)

@@ -48,6 +48,8 @@ class _PolicyOps:
             raise TypeError(f"policy: {type(policy).__name__} has neither a softmax head nor log_prob_and_score")
         self.params = list(policy.parameters())
         self._cache = (None, None)
+        # uniforms per action: one inverse-CDF draw for a categorical head, one normal per action dim
+        self.n_uniforms = 1 if self.discrete else int(policy.out_features)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -84,10 +86,9 @@ class OnlineGPOMDP:
         lmbda: trace decay; alpha: learning rate.
     """
 
-    n_uniforms = 1
-
     def __init__(self, policy: nn.Module, lmbda: float, alpha: float, reset_traces: bool = True):
         self.ops = _PolicyOps(policy)
+        self.n_uniforms = self.ops.n_uniforms
         self.lmbda, self.alpha, self.reset_traces = check_rate("lmbda", lmbda), float(alpha), bool(reset_traces)
         self.z = [torch.zeros_like(p) for p in self.ops.params]
 
@@ -126,11 +127,10 @@ class OnlineNAC:
         lmbda, alpha, gamma, beta, epsilon: 0.8, 0.01, 0.95, 0.9, pi/180 in 6.3.3.
     """
 
-    n_uniforms = 1
-
     def __init__(self, policy: nn.Module, features: nn.Module, *, lmbda: float, alpha: float, gamma: float,
                  beta: float, epsilon: float):
         self.ops = _PolicyOps(policy)
+        self.n_uniforms = self.ops.n_uniforms
         self.features, self.alpha = features, float(alpha)
         B = torch.Size(policy.batch_shape)
         n_actor = sum(p[(0,) * len(B)].numel() for p in self.ops.params)

@@ -136,3 +136,15 @@ def test_gaussian_actions_stay_finite_when_a_float32_uniform_rounds_to_one():
     learner = OnlineGPOMDP(_gauss(2, dtype=torch.float32), 0.9, 0.01)
     a = learner.act(torch.zeros(2, 1, 4), torch.tensor([[[1.0]], [[0.0]]]))
     assert torch.isfinite(a).all() and a[0, 0, 0] > 0 > a[1, 0, 0]
+
+
+def test_gaussian_learners_draw_one_uniform_per_action_dim():
+    """A 2-D Gaussian policy explores each action dim with its own noise (no shared draw)."""
+    policy = LinearGaussian(4, 2, sigma2=0.1, batch_shape=(3,))
+    for learner in (OnlineGPOMDP(policy, 0.9, 0.01),
+                    OnlineNAC(policy, QuadraticFeatures(4), lmbda=0.8, alpha=0.01, gamma=0.95, beta=0.9, epsilon=0.01)):
+        assert learner.n_uniforms == 2
+        u = torch.tensor([0.1, 0.9]).expand(3, 1, 2)
+        noise = learner.act(torch.zeros(3, 1, 4), u)  # mean 0: the action is the noise
+        assert torch.all(noise[..., 0] < 0) and torch.all(noise[..., 1] > 0)
+    assert OnlineGPOMDP(SoftmaxHead(ANN(2, 10, 3, batch_shape=(3,))), 0.98, 0.1).n_uniforms == 1
