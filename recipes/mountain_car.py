@@ -8,8 +8,8 @@ Metric: steps to the goal per episode (200 when the cap is hit; lower is better)
 (value-iteration) levels of ``auv_torchrl.envs.references``.
 
 QL needs ~1e7 episodes in the thesis, out of reach for 100 runs here: its full preset runs fewer
-runs, each with many envs feeding its one table (episodes are counted per run in the order they
-end), for 1e6 episodes per run. ``report.md`` states exactly what ran.
+runs, each with many envs feeding its one table (a run's episodes are numbered in the order they
+start), for 1e6 episodes per run. ``report.md`` states exactly what ran.
 """
 
 from __future__ import annotations
@@ -153,9 +153,8 @@ def main(args: Args) -> dict:
                       f"ANN without biases, softmax eq. 6.3) for {args.runs} runs x {args.episodes} episodes"),
            "qlearning": (f"QL (Algorithm 2, 180 x 150 grid, epsilon {args.ql_epsilon}, gamma {args.ql_gamma}, alpha "
                          f"{args.ql_alpha}, U(0,1) initial table) for {args.ql_runs} runs x {args.ql_episodes} "
-                         f"episodes, {args.ql_envs} envs per run adding their updates to the run's table; with "
-                         f"several envs per run, episodes are numbered in the order they end, so the first "
-                         f"~{args.ql_envs} slots favour short episodes")}
+                         f"episodes, {args.ql_envs} envs per run adding their updates to the run's table, a run's "
+                         f"episodes numbered in the order they start")}
     what = ("Ran: " + "; ".join(f"{ran[k]}, {r.wall_s:.0f} s, {r.step_count} batched steps" for k, r in runs.items())
             + f". Seed {args.seed}. Starts uniform over the state box, 200-step cap (SPEC 2.1).")
     summary = write_results(out, recipe="mountain_car", seed=args.seed, results=results, references=refs,

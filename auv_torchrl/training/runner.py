@@ -4,8 +4,10 @@ The batch is ``[runs, envs]``: run r owns ``envs`` environment copies (1 for the
 learners; several for tabular QL, which then feed one table per run) and its own random
 streams (``BatchedStreams`` elements ``r * envs .. r * envs + envs - 1``), so a run's curve is the
 same whether it runs alone or among 99 others. Runs move through episodes asynchronously (each
-env resets on its own when its episode ends); a run stops learning and recording once it has
-``episodes`` episodes. The step path calls the task's pure-tensor dynamics and the learner's
+env resets on its own when its episode ends). A run numbers its episodes in the order they START
+(those starting on the same step in env order), so the curve's first slots hold every env's first
+episode, long ones included (numbering by completion would fill them with the short ones); a run
+stops learning and recording once its first ``episodes`` episodes have ended. The step path calls the task's pure-tensor dynamics and the learner's
 tensor-level update: no TensorDict, no Python loop over runs.
 
 A *task* (episodic dynamics; the benchmark envs ``MountainCarEnv`` and ``CartPoleEnv`` are tasks)
@@ -110,7 +112,9 @@ class BatchedRunner:
         self.obs = task.start_states(self.streams.uniform(task.obs_dim))
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_ret = torch.zeros(shape, dtype=torch.float64)
-        self.ep_count = torch.zeros(runs, dtype=torch.long)
+        self.ep_count = torch.zeros(runs, dtype=torch.long)  # recorded episodes per run
+        self.ep_slot = torch.arange(envs).expand(shape).clone()  # curve slot of each env's current episode
+        self.n_started = torch.full((runs,), envs, dtype=torch.long)
         # a spare last column takes the writes of envs whose episode did not end (no sync needed)
         self._curves = torch.full((runs, episodes + 1), float("nan"), dtype=torch.float64)
         self.step_count = 0
@@ -128,6 +132,7 @@ class BatchedRunner:
     def _state(self) -> dict:
         return {"learner": self.learner.state_dict(), "streams": self.streams.state_dict(),
                 "obs": self.obs, "ep_len": self.ep_len, "ep_ret": self.ep_ret, "ep_count": self.ep_count,
+                "ep_slot": self.ep_slot, "n_started": self.n_started,
                 "curves": self._curves, "step_count": self.step_count, "u": self._u, "wall_s": self.wall_s,
                 "config": self._config()}
 
@@ -146,7 +151,12 @@ class BatchedRunner:
             raise ValueError(f"checkpoint {path}: configuration {state['config']} differs from {self._config()}")
         self.learner.load_state_dict(state["learner"])
         self.streams.load_state_dict(state["streams"])
-        for k in ("obs", "ep_len", "ep_ret", "ep_count"):
+        if "ep_slot" not in state:  # written before start-order numbering: the same thing for one env per run
+            if self.envs != 1:
+                raise ValueError(f"checkpoint {path}: numbers episodes by completion (written before start-order "
+                                 f"numbering); rerun without resume")
+            state |= {"ep_slot": state["ep_count"][:, None], "n_started": state["ep_count"] + 1}
+        for k in ("obs", "ep_len", "ep_ret", "ep_count", "ep_slot", "n_started"):
             setattr(self, k, state[k].clone())
         self._curves = state["curves"].clone()
         self.step_count, self._u, self.wall_s = state["step_count"], state["u"], state["wall_s"]
@@ -171,12 +181,13 @@ class BatchedRunner:
         self.ep_ret += reward
         done = terminated | (self.ep_len >= self.task.max_steps)
         self.learner.update(obs, action, reward, next_obs, terminated, done, active)
-        # episodes ending together in one run take consecutive slots in env order
-        slot = self.ep_count[:, None] + done.cumsum(1) - 1
-        keep = done & (slot < self.episodes) & active[:, None]
+        keep = done & (self.ep_slot < self.episodes) & active[:, None]
         value = self.ep_len if self.metric == "steps" else self.ep_ret
-        self._curves[self._rows, torch.where(keep, slot, self.episodes)] = value.to(torch.float64)
+        self._curves[self._rows, torch.where(keep, self.ep_slot, self.episodes)] = value.to(torch.float64)
         self.ep_count += keep.sum(1)
+        # episodes starting together in one run take consecutive slots in env order
+        self.ep_slot = torch.where(done, self.n_started[:, None] + done.cumsum(1) - 1, self.ep_slot)
+        self.n_started += done.sum(1)
         self.obs = torch.where(done[..., None], self.task.start_states(u[..., n_u:]), next_obs)
         self.ep_len.masked_fill_(done, 0)
         self.ep_ret.masked_fill_(done, 0.0)

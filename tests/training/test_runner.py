@@ -82,16 +82,33 @@ def test_each_run_stops_at_exactly_its_episodes():
     assert r.ep_count.tolist() == [10, 10, 10] and torch.isfinite(res.curves).all()
 
 
-def test_interrupted_and_resumed_equals_uninterrupted(tmp_path):
-    _, full = _run(4)
+@pytest.mark.parametrize("envs", [1, 3])
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, envs):
+    _, full = _run(4, envs=envs)
     ck = tmp_path / "ck.pt"
-    _, part = _run(4, checkpoint=ck, until_step=123, checkpoint_every=50)
+    _, part = _run(4, envs=envs, checkpoint=ck, until_step=123, checkpoint_every=50)
     assert not part.finished and part.steps == 123
-    r2 = BatchedRunner(Walk(), Logistic(4), runs=4, episodes=40, seed=5, block=16)
+    r2 = BatchedRunner(Walk(), Logistic(4), runs=4, episodes=40, seed=5, envs=envs, block=16)
     rest = r2.run(checkpoint=ck, resume=True)
     assert rest.finished and rest.steps == full.steps
     torch.testing.assert_close(rest.curves, full.curves, rtol=0, atol=0)
-    torch.testing.assert_close(r2.learner.theta, _run(4)[0].learner.theta, rtol=0, atol=0)
+    torch.testing.assert_close(r2.learner.theta, _run(4, envs=envs)[0].learner.theta, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("envs", [1, 3])
+def test_checkpoint_from_before_start_order_numbering(tmp_path, envs):
+    # such checkpoints lack the start-order state: with one env per run it follows from the episode count
+    ck = tmp_path / "ck.pt"
+    _run(4, envs=envs, checkpoint=ck, until_step=123)
+    state = torch.load(ck, weights_only=False)
+    del state["ep_slot"], state["n_started"]
+    torch.save(state, ck)
+    r2 = BatchedRunner(Walk(), Logistic(4), runs=4, episodes=40, seed=5, envs=envs, block=16)
+    if envs > 1:
+        with pytest.raises(ValueError, match="completion"):
+            r2.run(checkpoint=ck, resume=True)
+    else:
+        torch.testing.assert_close(r2.run(checkpoint=ck, resume=True).curves, _run(4)[1].curves, rtol=0, atol=0)
 
 
 def test_resume_refuses_another_configuration(tmp_path):
@@ -108,3 +125,45 @@ def test_bad_arguments_raise(kw, msg):
     args = {"runs": 2, "episodes": 3} | kw
     with pytest.raises(ValueError, match=msg):
         BatchedRunner(Walk(), Logistic(2), **args)
+
+
+class Countdown:
+    """A fixed-length episode: the start state is the number of steps it lasts (1..20, from the start
+    uniform); actions are ignored, so every env's episode lengths follow from its stream alone."""
+
+    max_steps = 50
+    obs_dim = 1
+
+    def start_states(self, u):
+        return (u * 20).ceil()
+
+    def transition(self, x, a):
+        return x - 1, -torch.ones_like(x), x <= 1
+
+
+class Idle:
+    n_uniforms = 1
+
+    def act(self, x, u):
+        return torch.zeros(x.shape[:-1])
+
+    def update(self, *transition):
+        pass
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, s):
+        pass
+
+
+def test_episodes_of_several_envs_are_numbered_in_the_order_they_start():
+    envs, episodes = 6, 60
+    r = BatchedRunner(Countdown(), Idle(), runs=1, envs=envs, episodes=episodes, seed=3, block=16)
+    curve = r.run().curves[0].tolist()
+    # env m of that run draws from stream element m, as run m of one-env runs does: its episode lengths
+    lengths = BatchedRunner(Countdown(), Idle(), runs=envs, episodes=episodes, seed=3, block=16).run().curves
+    starts = [(sum(lengths[m, :k].tolist()), m, lengths[m, k].item()) for m in range(envs) for k in range(episodes)]
+    assert curve == [length for *_, length in sorted(starts)[:episodes]]
+    # the first slots are every env's first episode: not biased towards short ones
+    assert curve[:envs] == lengths[:, 0].tolist()
