@@ -17,13 +17,10 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import torch
-from torch import nn
-
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv
-from auv_torchrl.envs.cable_tracking.env import OBS_BOUNDS, START_UNIFORMS
 from auv_torchrl.envs.cable_tracking.references import mean_returns, proportional_action, zero_action
-from auv_torchrl.modules import ANN, BarycentricInterpolator, GaussianHead, uniform_mesh
+from auv_torchrl.modules import ANN, GaussianHead
+from auv_torchrl.training.cable import Observed, RunnerTask, barycentric_sub_policies
 from auv_torchrl.training.cli import parse_args
 from auv_torchrl.training.learners import OnlineGPOMDP
 from auv_torchrl.training.plots import plot_learning_curves
@@ -71,75 +68,6 @@ class Args:
 
 QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
 THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
-
-
-class RunnerTask:
-    """A ``CableTrackingEnv`` as a ``BatchedRunner`` task: the runner carries the env's state vector
-    (the observation in its first 4 columns); ``obs_dim`` is the runner's count of start uniforms."""
-
-    def __init__(self, env: CableTrackingEnv):
-        self.env, self.max_steps, self.obs_dim = env, env.max_steps, START_UNIFORMS
-
-    def start_states(self, u: torch.Tensor) -> torch.Tensor:
-        return self.env.start_states(u)
-
-    def transition(self, state: torch.Tensor, action: torch.Tensor):
-        return self.env.transition(state, action)
-
-
-class Observed:
-    """A runner learner acting on the observation part of the task's state (its exploration uniforms
-    are the learner's: one per action dimension, a_sway and a_yaw)."""
-
-    def __init__(self, learner):
-        self.learner = learner
-        self.n_uniforms = learner.n_uniforms
-
-    def act(self, state, u):
-        return self.learner.act(CableTrackingEnv.observation(state), u)
-
-    def update(self, state, action, reward, next_state, terminated, done, active):
-        self.learner.update(CableTrackingEnv.observation(state), action, reward,
-                            CableTrackingEnv.observation(next_state), terminated, done, active)
-
-    def state_dict(self) -> dict:
-        return self.learner.state_dict()
-
-    def load_state_dict(self, state: dict) -> None:
-        self.learner.load_state_dict(state)
-
-
-class SubPolicyMeans(nn.Module):
-    """(a_sway, a_yaw) from two 2-D modules (6.2.3, figs. 35-36): sway on (x_g, dx_g/dt), yaw on
-    (Theta, dTheta/dt) of the observation (Theta, dTheta/dt, x_g, dx_g/dt)."""
-
-    in_features, out_features = 4, 2
-
-    def __init__(self, sway: nn.Module, yaw: nn.Module):
-        super().__init__()
-        self.sway, self.yaw = sway, yaw
-        self.batch_shape = sway.batch_shape
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.sway(obs[..., 2:]), self.yaw(obs[..., :2])], -1)
-
-    def per_sample_grads(self, obs: torch.Tensor, delta: torch.Tensor) -> dict[str, torch.Tensor]:
-        grads = {f"sway.{k}": g for k, g in self.sway.per_sample_grads(obs[..., 2:], delta[..., :1]).items()}
-        return grads | {f"yaw.{k}": g for k, g in self.yaw.per_sample_grads(obs[..., :2], delta[..., 1:]).items()}
-
-
-def sub_policy_mesh(dof: str, runs: int, divisions: int, init_bound: float, streams) -> BarycentricInterpolator:
-    """A barycentric mesh with ``divisions`` cells per axis over a sub-policy's observation bounds
-    (6.2.1): ``"sway"`` on (x_g, dx_g/dt), ``"yaw"`` on (Theta, dTheta/dt); one output."""
-    theta, dtheta, x_g, dx_g = OBS_BOUNDS
-    a, b = (x_g, dx_g) if dof == "sway" else (theta, dtheta)
-    return BarycentricInterpolator(uniform_mesh((-a, -b), (a, b), divisions), 1, batch_shape=(runs,),
-                                   init_bound=init_bound, streams=streams)
-
-
-def barycentric_sub_policies(runs: int, divisions: int, init_bound: float, streams) -> SubPolicyMeans:
-    """The two meshes of 6.2.3 as one (a_sway, a_yaw) mean."""
-    return SubPolicyMeans(*(sub_policy_mesh(d, runs, divisions, init_bound, streams) for d in ("sway", "yaw")))
 
 
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:

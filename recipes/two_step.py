@@ -36,14 +36,12 @@ from auv_torchrl.envs.cable_tracking.references import mean_returns, proportiona
 from auv_torchrl.modules import GaussianHead, LinearGaussian, QuadraticFeatures  # noqa: E402
 from auv_torchrl.random import BatchedStreams  # noqa: E402
 from auv_torchrl import io  # noqa: E402
+from auv_torchrl.training.cable import DOFS, RunnerTask, SubPolicyLearners, sub_policy_mesh  # noqa: E402
 from auv_torchrl.training.cli import parse_args  # noqa: E402
 from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC  # noqa: E402
 from auv_torchrl.training.plots import plot_learning_curves  # noqa: E402
 from auv_torchrl.training.report import AlgoResult, write_results  # noqa: E402
 from auv_torchrl.training.runner import BatchedRunner, init_streams  # noqa: E402
-from cable_tracking_sim import RunnerTask, sub_policy_mesh  # noqa: E402
-
-DOFS = ("sway", "yaw")
 
 
 @dataclass
@@ -106,57 +104,6 @@ QUICK = dict(runs=3, episodes=8, tests=2, real_runs=4, altitude_up_run=2, altitu
              compile=False)
 THESIS = {"nac_sway": (-15.0, 1100.0), "nac_yaw": (-6.0, 1400.0), "gpomdp_sway": (-35.0, 2200.0),
           "gpomdp_yaw": (-19.0, 600.0)}  # SPEC 6 / 6.4.4: final reward, episodes to reach it
-
-
-class SubPolicyLearners:
-    """Two runner learners, sway on (x_g, dx_g/dt) with ``reward_sway`` and yaw on (Theta,
-    dTheta/dt) with ``reward_yaw`` (6.4.2, 6.4.3), on the env's state vector; records each DoF's
-    return per episode (``curves[dof]`` ``[runs, episodes]``). One env per run."""
-
-    def __init__(self, sway, yaw, runs: int, episodes: int):
-        self.learners = {"sway": sway, "yaw": yaw}
-        # each sub-learner's exploration uniforms, side by side in the runner's draw
-        widths = [self.learners[d].n_uniforms for d in DOFS]
-        self._u_slices = dict(zip(DOFS, (slice(sum(widths[:i]), sum(widths[:i + 1])) for i in range(len(DOFS)))))
-        self.n_uniforms = sum(widths)
-        self.episodes = episodes
-        self.returns = torch.zeros(runs, 2, dtype=torch.float64)
-        self._curves = torch.full((runs, 2, episodes + 1), float("nan"), dtype=torch.float64)
-        self.count = torch.zeros(runs, dtype=torch.long)
-
-    @property
-    def curves(self) -> dict[str, torch.Tensor]:
-        return {d: self._curves[:, i, :-1] for i, d in enumerate(DOFS)}
-
-    @staticmethod
-    def observations(state: torch.Tensor) -> dict[str, torch.Tensor]:
-        obs = CableTrackingEnv.observation(state)
-        return {"sway": obs[..., 2:], "yaw": obs[..., :2]}
-
-    def act(self, state, u):
-        obs = self.observations(state)
-        return torch.cat([self.learners[d].act(obs[d], u[..., self._u_slices[d]]) for d in DOFS], -1)
-
-    def update(self, state, action, reward, next_state, terminated, done, active):
-        obs, nxt = self.observations(state), self.observations(next_state)
-        rewards = CableTrackingEnv.dof_rewards(next_state)
-        for i, d in enumerate(DOFS):
-            self.learners[d].update(obs[d], action[..., i:i + 1], rewards[i], nxt[d], terminated, done, active)
-        self.returns += torch.stack(rewards, -1)[:, 0].double()
-        ended = done[:, 0] & active
-        slot = torch.where(ended & (self.count < self.episodes), self.count, self.episodes)
-        self._curves[torch.arange(slot.numel()), :, slot] = self.returns
-        self.count += ended
-        self.returns.masked_fill_(done[:, :1], 0.0)
-
-    def state_dict(self) -> dict:
-        return {"learners": {d: l.state_dict() for d, l in self.learners.items()}, "returns": self.returns.clone(),
-                "curves": self._curves.clone(), "count": self.count.clone()}
-
-    def load_state_dict(self, state: dict) -> None:
-        for d, l in self.learners.items():
-            l.load_state_dict(state["learners"][d])
-        self.returns, self._curves, self.count = (state[k].clone() for k in ("returns", "curves", "count"))
 
 
 def nac_learners(args: Args, runs: int, episodes: int, streams) -> SubPolicyLearners:

@@ -78,6 +78,9 @@ X_G_MAX = THESIS_X_G_BOUND
 X_G_RATE_MAX = 0.5
 OBS_BOUNDS = (THETA_MAX, THETA_RATE_MAX, X_G_MAX, X_G_RATE_MAX)
 """Bounds of (Theta, dTheta/dt, x_g, dx_g/dt), 6.2.1."""
+DOF_OBS = {"sway": slice(2, 4), "yaw": slice(0, 2)}
+"""Each sub-policy's part of the observation (6.2.3, 6.4.2): sway (x_g, dx_g/dt), yaw (Theta, dTheta/dt);
+in the order of their actions (a_sway, a_yaw)."""
 
 ZONE_X_G = 0.15
 ZONE_THETA = math.radians(15.0)
@@ -258,14 +261,14 @@ class CableTrackingEnv(EnvBase):
         b, dev, dt = self.batch_size, self.device, self.dtype
         bounds = torch.tensor(OBS_BOUNDS, dtype=dt, device=dev)
 
-        def box(idx):
-            high = bounds[idx].expand(*b, len(idx)).clone()
-            return Bounded(-high, high, (*b, len(idx)), device=dev, dtype=dt)
+        def box(part: slice):
+            high = bounds[part].expand(*b, -1).clone()
+            return Bounded(-high, high, high.shape, device=dev, dtype=dt)
 
         flag = Categorical(2, (*b, 1), dtype=torch.bool, device=dev)
         scalar = Unbounded((*b, 1), device=dev, dtype=dt)
         self.observation_spec = Composite(
-            observation=box([0, 1, 2, 3]), observation_sway=box([2, 3]), observation_yaw=box([0, 1]),
+            observation=box(_OBS), **{f"observation_{d}": box(part) for d, part in DOF_OBS.items()},
             cable_visible=flag.clone(), reward_sway=scalar.clone(), reward_yaw=scalar.clone(),
             step_count=Unbounded((*b, 1), dtype=torch.int64, device=dev),
             state=Unbounded((*b, STATE_DIM), device=dev, dtype=dt),
@@ -423,6 +426,11 @@ class CableTrackingEnv(EnvBase):
         return state[..., _OBS]
 
     @staticmethod
+    def dof_observations(obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``{"sway": (x_g, dx_g/dt), "yaw": (Theta, dTheta/dt)}`` of an observation ``[..., 4]`` (``DOF_OBS``)."""
+        return {d: obs[..., s] for d, s in DOF_OBS.items()}
+
+    @staticmethod
     def dof_rewards(state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The continuous sway and yaw rewards (6.4.2) of the step that led to ``state``, ``[...]`` each."""
         return state[..., _R_SWAY], state[..., _R_YAW]
@@ -456,7 +464,7 @@ class CableTrackingEnv(EnvBase):
 
     def _output(self, state: torch.Tensor, reward=None, terminated=None, truncated=None) -> TensorDict:
         obs = state[..., _OBS]
-        out = TensorDict(observation=obs, observation_sway=obs[..., 2:], observation_yaw=obs[..., :2],
+        out = TensorDict(observation=obs, **{f"observation_{d}": o for d, o in self.dof_observations(obs).items()},
                          cable_visible=state[..., _VISIBLE:_VISIBLE + 1] > 0,
                          reward_sway=state[..., _R_SWAY:_R_SWAY + 1], reward_yaw=state[..., _R_YAW:_R_YAW + 1],
                          step_count=state[..., _COUNT:_COUNT + 1].round().long(), state=state,
