@@ -18,7 +18,8 @@ def check_input(x: torch.Tensor, in_features: int, batch_shape: torch.Size, name
         raise ValueError(
             f"{name}: expected shape [{', '.join(map(str, batch_shape))}{', ' if nb else ''}..., {in_features}], "
             f"got {list(x.shape)}")
-    if not torch.isfinite(x).all():
+    # reading the values back would split a torch.compile'd graph (as auv.vehicle._check): skipped there
+    if not torch.compiler.is_compiling() and not torch.isfinite(x).all():
         raise ValueError(f"{name}: contains NaN or inf")
 
 
