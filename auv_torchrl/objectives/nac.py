@@ -15,6 +15,9 @@ from auv_torchrl.objectives.traces import (actor_parameters, check_rate, linear_
                                            next_key, per_run_scores, read, unflatten)
 
 
+SOLVERS = ("ridge", "lu")
+
+
 class LSTDQ(nn.Module):
     """LSTD-Q(lambda) sufficient statistics of Algorithm 10 for a batch of runs, on plain tensors.
 
@@ -26,18 +29,32 @@ class LSTDQ(nn.Module):
     the last ``lag`` solutions, oldest first; ``lag = 1`` compares consecutive solutions ("two
     consecutive natural gradients", 3.5).
 
-    The solve is Tikhonov-regularised least squares, min |A tau - b|^2 + rho |tau|^2 with
-    rho = ridge * |A|_F^2 / D (+ a float64 tiny), by Cholesky of A^T A + rho I in float64 (positive
-    definite, condition number below ~D / ridge): finite for any finite A, singular ones included
-    (tau = 0 when A = 0), and A^-1 b to within ~ridge when A is well conditioned. z, A, b, w_prev
-    are buffers (state_dict), float64 by default (``dtype``): the solve is the precision-sensitive
-    step, and keeping the statistics in float64 spares a conversion per transition.
+    ``solver``: how [v, w] = A^-1 b is computed, in float64.
+
+    - ``"ridge"`` (default, kept for existing experiments): Tikhonov-regularised least squares,
+      min |A tau - b|^2 + rho |tau|^2 with rho = ridge * |A|_F^2 / D (+ a float64 tiny), by Cholesky of
+      A^T A + rho I: finite for any finite A (tau = 0 when A = 0), but A^-1 b only when cond(A)^2 is
+      well below 1 / ridge. The cart-pole's A (11 quadratic features of states ~0.05 beside the
+      constant 1) has cond ~1e8: there the ridge dominates, v comes out ~10x too small and w is
+      wrong in direction (tests/objectives/test_nac.py, 4-D truth).
+    - ``"lu"``: A^-1 b (eq. 2.51 as written) by LU with partial pivoting after exact power-of-two
+      row and column equilibration; exact to ~cond(A) * 1e-16. Where A is numerically singular
+      (equilibrated pivots below ``rcond`` times the largest, e.g. before D transitions, or A = 0)
+      tau = 0, so the angle test holds the actor.
+
+    z, A, b, w_prev are buffers (state_dict), float64 by default (``dtype``): with cond(A) ~1e8,
+    float32 statistics would lose the solution in their rounding.
     """
 
     def __init__(self, n_critic: int, n_actor: int, batch_shape=(), lmbda: float = 0.8, gamma: float = 0.95,
                  beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10, lag: int = 1,
-                 dtype: torch.dtype = torch.float64):
+                 dtype: torch.dtype = torch.float64, solver: str = "ridge", rcond: float = 1e-12):
         super().__init__()
+        if solver not in SOLVERS:
+            raise ValueError(f"solver: must be one of {SOLVERS}, got {solver!r}")
+        self.solver, self.rcond = solver, float(rcond)
+        if not 0 < self.rcond < 1:
+            raise ValueError(f"rcond: must be in (0, 1), got {rcond}")
         self.n_critic, self.n_actor = int(n_critic), int(n_actor)
         self.batch_shape = torch.Size(batch_shape)
         self.lmbda, self.gamma, self.beta = check_rate("lmbda", lmbda), check_rate("gamma", gamma), check_rate("beta", beta)
@@ -77,14 +94,30 @@ class LSTDQ(nn.Module):
         self.b.add_(self.z * reward.to(dt).unsqueeze(-1))
 
     def solve(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(v ``[*B, n_critic]``, w ``[*B, n_actor]``) from the regularised solve of A [v, w] = b."""
+        """(v ``[*B, n_critic]``, w ``[*B, n_actor]``) solving A [v, w] = b (``solver``)."""
+        tau = self._solve_lu() if self.solver == "lu" else self._solve_ridge()
+        return tau[..., :self.n_critic], tau[..., self.n_critic:]
+
+    def _solve_lu(self) -> torch.Tensor:
+        A, b = self.A.to(torch.float64), self.b.to(torch.float64)
+        # powers of two: the scaling itself rounds nothing; zero rows/columns keep scale 1
+        row = torch.ldexp(torch.ones_like(b), -torch.frexp(A.abs().amax(-1)).exponent)
+        A = A * row.unsqueeze(-1)
+        col = torch.ldexp(torch.ones_like(b), -torch.frexp(A.abs().amax(-2)).exponent)
+        A = A * col.unsqueeze(-2)
+        LU, pivots, info = torch.linalg.lu_factor_ex(A)
+        u = LU.diagonal(dim1=-2, dim2=-1).abs()
+        ok = (info == 0) & (u.amin(-1) > self.rcond * u.amax(-1))
+        y = torch.linalg.lu_solve(LU, pivots, (b * row).unsqueeze(-1)).squeeze(-1) * col
+        return torch.where(ok.unsqueeze(-1), y, torch.zeros_like(y)).to(self.z.dtype)
+
+    def _solve_ridge(self) -> torch.Tensor:
         A, b = self.A.to(torch.float64), self.b.to(torch.float64)
         D = A.shape[-1]
         rho = self.ridge * A.square().sum((-2, -1)) / D + torch.finfo(torch.float64).tiny
         normal = A.mT @ A + torch.eye(D, dtype=A.dtype, device=A.device) * rho[..., None, None]
         L, _ = torch.linalg.cholesky_ex(normal)
-        tau = torch.cholesky_solve((A.mT @ b.unsqueeze(-1)), L).squeeze(-1).to(self.z.dtype)
-        return tau[..., :self.n_critic], tau[..., self.n_critic:]
+        return torch.cholesky_solve((A.mT @ b.unsqueeze(-1)), L).squeeze(-1).to(self.z.dtype)
 
     def gate(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(angle(w, w_{t-lag}), stepped = angle <= epsilon); forgets z, A, b by beta where stepped (2.53)
@@ -129,6 +162,7 @@ class NACLoss(EpisodicLoss):
         lmbda, gamma, beta, epsilon: 0.8, 0.95, 0.9, pi/180 in 6.3.3 and 6.4.2.
         ridge: relative Tikhonov weight of the solve (``LSTDQ``).
         lag: compare w with the solution ``lag`` transitions earlier (1: consecutive, 3.5).
+        solver: ``LSTDQ``'s (``"ridge"`` default; ``"lu"`` is A^-1 b also when A is ill-conditioned).
 
     Example:
         >>> loss = NACLoss(PolicyActor(LinearGaussian(4, 1, batch_shape=(100,))), QuadraticFeatures(4))
@@ -155,7 +189,8 @@ class NACLoss(EpisodicLoss):
     _next_keys = ("observation", "reward", "done", "terminated")
 
     def __init__(self, actor: nn.Module, critic_features: nn.Module, lmbda: float = 0.8, gamma: float = 0.95,
-                 beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10, lag: int = 1):
+                 beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10, lag: int = 1,
+                 solver: str = "ridge"):
         self._functional = False
         super().__init__()
         self.reduction = "sum"
@@ -167,7 +202,7 @@ class NACLoss(EpisodicLoss):
         params, batch_shape = actor_parameters(actor)
         self._init_episodes(batch_shape)
         self.lstdq = LSTDQ(n_critic, n_per_run(params, batch_shape), batch_shape, lmbda, gamma, beta,
-                           epsilon, ridge, lag)
+                           epsilon, ridge, lag, solver=solver)
 
     def reset(self) -> None:
         """Forget the critic's statistics and the episode state (a fresh learner with the same actor)."""

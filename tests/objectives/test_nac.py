@@ -244,3 +244,78 @@ def test_angle_gate_compares_with_the_solution_lag_transitions_earlier(lag):
         else:
             truth = math.acos(float(torch.dot(w, ws[t - lag])))
             assert abs(float(angle) - truth) < 1e-6 and bool(stepped) == (truth <= math.radians(10))
+
+
+def cartpole_truth(K, sigma2, gamma):
+    """Exact [v, w] of N(a | K x, sigma^2) with learned sigma (parameter order eta, K) on the unclipped,
+    never-terminating cart-pole (eq. 6.4): V(x) = -x^T P x - c with P the discounted Lyapunov solution,
+    Q(x, K x + e) - V(x) = -2 e (gamma B^T P (A + B K) + R K) x - M (e^2 - sigma^2), M = R + gamma B^T P B,
+    matched to the compatible features (e x / sigma^2 for K, (e^2 / sigma^2 - 1) / sigma * dsigma/deta for eta)."""
+    import numpy as np
+    import scipy.linalg
+    from auv_torchrl.envs.cartpole import CartPoleEnv
+    env = CartPoleEnv(dtype=torch.float64)
+    A, B, Q, R = env.A.numpy(), env.B.numpy()[:, None], env.Q.numpy(), env.R
+    K = np.asarray(K, dtype=np.float64)[None]
+    Acl = A + B @ K
+    P = scipy.linalg.solve_discrete_lyapunov(np.sqrt(gamma) * Acl.T, Q + R * K.T @ K)
+    sigma = math.sqrt(sigma2)
+    s = sigma - 0.1                                   # sigmoid(-eta): sigma = 0.1 + s
+    M = R + gamma * (B.T @ P @ B).item()
+    w = np.concatenate([[M * sigma**3 / (s * (1 - s))], -2 * sigma2 * (gamma * B.T @ P @ Acl + R * K)[0]])
+    i, j = np.triu_indices(4)
+    v = np.concatenate([-np.where(i == j, 1.0, 2.0) * P[i, j], [-sigma2 * M / (1 - gamma)]])
+    return torch.as_tensor(v), torch.as_tensor(w)
+
+
+def cartpole_lstdq(solver, K, sigma2=0.1, gamma=0.95, n=3, T=600, dtype=torch.float64):
+    """LSTDQ of a fixed policy on the cart-pole's dynamics without clipping or termination, 200-step episodes."""
+    from auv_torchrl.envs.cartpole import CartPoleEnv
+    env = CartPoleEnv(action_max=1e9, p_max=1e9, theta_max=1e9, dtype=torch.float64)
+    pol = LinearGaussian(4, 1, sigma2=sigma2, learn_sigma=True, batch_shape=(n,), dtype=torch.float64)
+    with torch.no_grad():
+        pol.mean.K.copy_(torch.as_tensor(K).expand(n, 1, 4))
+    core, feats = LSTDQ(11, 5, (n,), lmbda=0.8, gamma=gamma, beta=1.0, solver=solver, dtype=dtype), QuadraticFeatures(4)
+    g = torch.Generator().manual_seed(0)
+    x = (torch.rand(n, 4, generator=g, dtype=torch.float64) - 0.5) * 0.1
+    for t in range(T):
+        a = pol.mean(x).detach() + math.sqrt(sigma2) * torch.randn(n, 1, generator=g, dtype=torch.float64)
+        nxt, r, _ = env.transition(x, a)
+        score = torch.cat([s.reshape(n, -1) for s in pol.log_prob_and_score(x, a)[1]], -1)
+        core.accumulate(feats(x), feats(nxt), score, r[:, 0], torch.zeros(n, dtype=torch.bool),
+                        torch.full((n,), t % 200 == 0))
+        x = nxt if (t + 1) % 200 else (torch.rand(n, 4, generator=g, dtype=torch.float64) - 0.5) * 0.1
+    return core
+
+
+@pytest.mark.parametrize("k", [0.5, 1.0])
+def test_lu_solve_is_the_exact_cartpole_natural_gradient(k):
+    """4-D cart-pole, K = k K* fixed: Q is exactly representable, so A^-1 b is the Lyapunov truth for any
+    data. A here has cond ~1e8 (features ~1e-3 beside the constant 1): the "lu" solve recovers [v, w] to
+    ~1e-8, which the ridge's normal equations (cond ~1e16) cannot."""
+    from auv_torchrl.envs import references
+    K = k * references.cartpole_lqr()[0]
+    core = cartpole_lstdq("lu", K)
+    assert float(torch.linalg.cond(core.A).min()) > 1e6              # the ill-conditioned case
+    v_true, w_true = cartpole_truth(K, 0.1, 0.95)
+    v, w = core.solve()
+    torch.testing.assert_close(w, w_true.expand_as(w), rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(v, v_true.expand_as(v), rtol=1e-6, atol=1e-7)
+
+
+def test_lu_solve_equals_the_direct_solve_and_holds_the_actor_when_singular():
+    g = torch.Generator().manual_seed(0)
+    core = LSTDQ(3, 2, batch_shape=(4,), solver="lu", dtype=torch.float64)
+    scale = torch.logspace(-6, 0, 5, dtype=torch.float64)           # badly scaled rows and columns
+    M = torch.randn(4, 5, 5, generator=g, dtype=torch.float64) + 5 * torch.eye(5, dtype=torch.float64)
+    core.A.copy_(scale[:, None] * M * scale.flip(0))
+    core.b.copy_(torch.randn(4, 5, generator=g, dtype=torch.float64))
+    torch.testing.assert_close(torch.cat(core.solve(), -1), torch.linalg.solve(core.A, core.b), rtol=1e-9, atol=0)
+    core.A[1] = 0.0                                                  # A = 0
+    core.A[2] = torch.outer(core.b[2], core.b[2])                    # rank one
+    v, w = core.solve()
+    assert (v[1:3] == 0).all() and (w[1:3] == 0).all() and torch.isfinite(v).all()
+    assert core.gate(w)[1][1:3].logical_not().all()                  # zero w never steps
+    torch.testing.assert_close(w[[0, 3]], torch.linalg.solve(core.A[[0, 3]], core.b[[0, 3]])[:, 3:], rtol=1e-9, atol=0)
+    with pytest.raises(ValueError, match="solver"):
+        LSTDQ(3, 2, solver="qr")

@@ -61,11 +61,13 @@ def test_online_gpomdp_equals_the_loss_online_step(make, env):
         obs = nxt
 
 
-def test_online_nac_follows_the_nac_loss():
+@pytest.mark.parametrize("options", [{}, {"lag": 5, "solver": "lu"}])
+def test_online_nac_follows_the_nac_loss(options):
     env = CartPoleEnv(dtype=torch.float64)
     ours, theirs = _gauss(3), _gauss(3)
-    learner = OnlineNAC(ours, QuadraticFeatures(4), **NAC_KW)
-    loss = NACLoss(PolicyActor(theirs), QuadraticFeatures(4), **{k: v for k, v in NAC_KW.items() if k != "alpha"})
+    learner = OnlineNAC(ours, QuadraticFeatures(4), **NAC_KW, **options)
+    loss = NACLoss(PolicyActor(theirs), QuadraticFeatures(4), **{k: v for k, v in NAC_KW.items() if k != "alpha"},
+                   **options)
     opt = torch.optim.SGD(theirs.parameters(), lr=NAC_KW["alpha"])
     g = torch.Generator().manual_seed(2)
     obs = env.start_states(torch.rand(3, 1, 4, generator=g, dtype=torch.float64))
