@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import torch
+
 from auv_torchrl.envs import references
 from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
 from auv_torchrl.modules import ANN, SoftmaxHead
@@ -49,6 +51,13 @@ class Args:
     """GPOMDP eligibility decay (6.1.3)"""
     alpha: float = 0.1
     """GPOMDP learning rate (6.1.3)"""
+    baseline: float = 0.0
+    """GPOMDP reward baseline b: steps theta += alpha (r_{t+1} - b) z (2.6.2). 0 is the thesis's update,
+    whose noise at alpha 0.1 freezes every run at a random deterministic policy within ~100 episodes;
+    -1 (the per-step reward: 0 per step, +2 at the goal) removes that noise"""
+    scaled_inputs: bool = False
+    """GPOMDP's ANN sees (p, v) mapped affinely onto [-1, 1]^2 (the thesis feeds the raw state, whose v
+    spans only +-0.07, so v's weights get ~20x smaller gradients than p's)"""
     hidden: int = 10
     """ANN hidden tanh units (2-10-3, 50 weights, no biases; fig. 29)"""
     ql_runs: int = 10
@@ -85,6 +94,24 @@ QUICK = dict(runs=4, episodes=100, ql_runs=2, ql_envs=20, ql_episodes=1000, gree
 THESIS = {"gpomdp": (53.0, 6e4), "qlearning": (50.0, 1e7)}  # SPEC 6: final steps, episodes to reach them
 
 
+class GPOMDPTask:
+    """Mountain car as GPOMDP's runner task: rewards r - b, so that GPOMDP steps with (r_{t+1} - b) z
+    (a reinforcement baseline, 2.6.2); with ``scaled`` the state the runner keeps, hence the ANN's
+    input, is the true state mapped affinely from the box onto [-1, 1]^2 (identity otherwise)."""
+
+    def __init__(self, env: MountainCarEnv, b: float = 0.0, scaled: bool = False):
+        low, high = torch.tensor([P_MIN, V_MIN]), torch.tensor([P_MAX, V_MAX])
+        self.env, self.b, self.max_steps, self.obs_dim = env, float(b), env.max_steps, env.obs_dim
+        self.center, self.half = ((high + low) / 2, (high - low) / 2) if scaled else (torch.zeros(2), torch.ones(2))
+
+    def start_states(self, u):
+        return (self.env.start_states(u) - self.center) / self.half
+
+    def transition(self, x, action):
+        state, reward, terminated = self.env.transition(x * self.half + self.center, action)
+        return (state - self.center) / self.half, reward - self.b, terminated
+
+
 def main(args: Args) -> dict:
     if args.quick:
         args = replace(args, **QUICK)
@@ -102,7 +129,7 @@ def main(args: Args) -> dict:
     def gpomdp():
         policy = SoftmaxHead(ANN(2, args.hidden, 3, batch_shape=(args.runs,),
                                  streams=init_streams(args.runs, args.seed)))
-        return BatchedRunner(env, OnlineGPOMDP(policy, args.lmbda, args.alpha), runs=args.runs,
+        return BatchedRunner(GPOMDPTask(env, args.baseline, args.scaled_inputs), OnlineGPOMDP(policy, args.lmbda, args.alpha), runs=args.runs,
                              episodes=args.episodes, seed=args.seed, metric="steps", compile=args.compile)
 
     # tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run
@@ -149,8 +176,10 @@ def main(args: Args) -> dict:
         figs.append(plot_learning_curves(out / "compare_qlearning_gpomdp.png", sums, references=refs,
                                          ylabel="steps to goal", title="QL vs GPOMDP, mountain car (6.1.4)",
                                          logx=True))
-    ran = {"gpomdp": (f"GPOMDP (online Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}, 2-{args.hidden}-3 tanh "
-                      f"ANN without biases, softmax eq. 6.3) for {args.runs} runs x {args.episodes} episodes"),
+    variant = ((f", reward baseline b = {args.baseline:g} (thesis: none)" if args.baseline else "")
+               + (", inputs scaled to [-1, 1] (thesis: raw p, v)" if args.scaled_inputs else ""))
+    ran = {"gpomdp": (f"GPOMDP (online Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}{variant}, 2-{args.hidden}-3 "
+                      f"tanh ANN without biases, softmax eq. 6.3) for {args.runs} runs x {args.episodes} episodes"),
            "qlearning": (f"QL (Algorithm 2, 180 x 150 grid, epsilon {args.ql_epsilon}, gamma {args.ql_gamma}, alpha "
                          f"{args.ql_alpha}, U(0,1) initial table) for {args.ql_runs} runs x {args.ql_episodes} "
                          f"episodes, {args.ql_envs} envs per run adding their updates to the run's table, a run's "
