@@ -18,6 +18,13 @@ from auv_torchrl.objectives.traces import (actor_parameters, check_rate, linear_
 SOLVERS = ("ridge", "lu")
 
 
+def _power_of_two_scale(m: torch.Tensor) -> torch.Tensor:
+    """2^-e for m = f 2^e (f in [0.5, 1)), 1 where m = 0: multiplying by it rounds nothing. f / m is that
+    power exactly (same significand); no integer exponent, which torch.compile's CPU codegen mishandles."""
+    f = torch.frexp(m).mantissa
+    return torch.where(m > 0, f / m.masked_fill(m == 0, 1.0), torch.ones_like(m))
+
+
 class LSTDQ(nn.Module):
     """LSTD-Q(lambda) sufficient statistics of Algorithm 10 for a batch of runs, on plain tensors.
 
@@ -80,12 +87,16 @@ class LSTDQ(nn.Module):
         """Eqs. 2.49-2.51 for one transition per run: phi, phi_next ``[*B, n_critic]``, score ``[*B, n_actor]``,
         reward ``[*B]``, terminal and start ``[*B]`` bool."""
         B = self.batch_shape
-        for name, x, shape in (("phi", phi, (*B, self.n_critic)), ("phi_next", phi_next, (*B, self.n_critic)),
-                               ("score", score, (*B, self.n_actor)), ("reward", reward, B)):
+        inputs = (("phi", phi, (*B, self.n_critic)), ("phi_next", phi_next, (*B, self.n_critic)),
+                  ("score", score, (*B, self.n_actor)), ("reward", reward, B))
+        for name, x, shape in inputs:
             if x.shape != shape:
                 raise ValueError(f"{name}: expected shape {list(shape)}, got {list(x.shape)}")
-            if not torch.isfinite(x).all():
-                raise ValueError(f"{name}: contains NaN or inf")
+        # one host sync per transition, in eager mode only: under torch.compile a data-dependent raise
+        # would split the graph four ways (the runner's envs emit finite states by construction)
+        if not torch.compiler.is_compiling() and not torch.stack([torch.isfinite(x).all() for _, x, _ in inputs]).all():
+            name = next(name for name, x, _ in inputs if not torch.isfinite(x).all())
+            raise ValueError(f"{name}: contains NaN or inf")
         dt = self.z.dtype
         phi_hat = torch.cat([phi, score], -1).to(dt)
         phi_tilde = torch.cat([phi_next.masked_fill(terminal.unsqueeze(-1), 0.0), torch.zeros_like(score)], -1).to(dt)
@@ -100,16 +111,15 @@ class LSTDQ(nn.Module):
 
     def _solve_lu(self) -> torch.Tensor:
         A, b = self.A.to(torch.float64), self.b.to(torch.float64)
-        # powers of two: the scaling itself rounds nothing; zero rows/columns keep scale 1
-        row = torch.ldexp(torch.ones_like(b), -torch.frexp(A.abs().amax(-1)).exponent)
+        row = _power_of_two_scale(A.abs().amax(-1))
         A = A * row.unsqueeze(-1)
-        col = torch.ldexp(torch.ones_like(b), -torch.frexp(A.abs().amax(-2)).exponent)
+        col = _power_of_two_scale(A.abs().amax(-2))
         A = A * col.unsqueeze(-2)
-        LU, pivots, info = torch.linalg.lu_factor_ex(A)
+        LU, pivots, _ = torch.linalg.lu_factor_ex(A)
         u = LU.diagonal(dim1=-2, dim2=-1).abs()
-        ok = (info == 0) & (u.amin(-1) > self.rcond * u.amax(-1))
-        y = torch.linalg.lu_solve(LU, pivots, (b * row).unsqueeze(-1)).squeeze(-1) * col
-        return torch.where(ok.unsqueeze(-1), y, torch.zeros_like(y)).to(self.z.dtype)
+        y = torch.linalg.lu_solve(LU, pivots, (b * row).unsqueeze(-1)).squeeze(-1)
+        ok = (u.amin(-1) > self.rcond * u.amax(-1)) & torch.isfinite(y).all(-1)
+        return torch.where(ok.unsqueeze(-1), y * col, torch.zeros_like(y)).to(self.z.dtype)
 
     def _solve_ridge(self) -> torch.Tensor:
         A, b = self.A.to(torch.float64), self.b.to(torch.float64)
