@@ -4,7 +4,9 @@
     python recipes/cartpole.py --quick --out /tmp/cp           # under a minute
 
 Both learn the linear Gaussian policy N(a | K x, 0.1) (6.3.2) online, one update per transition;
-NAC's critic is the 11 quadratic features (6.3.3). Metric: return per episode (higher is better).
+NAC's critic is the 11 quadratic features (6.3.3), solved as A^-1 b by LU (``--nac-solver``: the
+regularised normal equations of earlier runs are biased at the cart-pole's cond(A) ~1e8). Metric:
+return per episode (higher is better).
 Figures like 40 (GPOMDP), 41 (NAC) and 42 (both), with the discrete-LQR optimum of the same env
 and start law (``auv_torchrl.envs.references``).
 
@@ -66,11 +68,16 @@ class Args:
     nac_beta: float = 0.9
     """NAC forgetting factor of z, A, b (6.3.3)"""
     nac_epsilon: float = math.pi / 180
-    """NAC angle threshold between consecutive w, radians (6.3.3)"""
+    """NAC angle threshold between w and the solution nac_lag transitions earlier, radians (6.3.3)"""
+    nac_lag: int = 1
+    """NAC angle test against w_{t-lag} (Algorithm 10's tau; 1: consecutive, as 6.3.3 and 3.5 write)"""
+    nac_solver: str = "lu"
+    """NAC critic solve: "lu" is [v, w] = A^-1 b (eq. 2.51); "ridge" the regularised normal equations of
+    the earlier runs, which the cart-pole's cond(A) ~1e8 biases (v ~10x small, w wrong in direction)"""
     reference_starts: int = 100_000
     """Monte-Carlo starts for the LQR reference return"""
-    compile: bool = False
-    """torch.compile the GPOMDP transition (NAC's solve does not compile)"""
+    compile: bool = True
+    """torch.compile each learner's whole transition (~1 min of warm-up; rounding differs from eager)"""
     checkpoint_every: int = 50_000
     """batched steps between checkpoints"""
     progress: bool = True
@@ -102,12 +109,13 @@ def main(args: Args) -> dict:
     learners = {
         "gpomdp": OnlineGPOMDP(policy(), args.gpomdp_lmbda, args.gpomdp_alpha),
         "nac": OnlineNAC(policy(), QuadraticFeatures(4), lmbda=args.nac_lmbda, alpha=args.nac_alpha,
-                         gamma=args.nac_gamma, beta=args.nac_beta, epsilon=args.nac_epsilon),
+                         gamma=args.nac_gamma, beta=args.nac_beta, epsilon=args.nac_epsilon, lag=args.nac_lag,
+                         solver=args.nac_solver, dtype=torch.float64),
     }
     results, walls = {}, {}
     for name, learner in learners.items():
         runner = BatchedRunner(env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
-                               metric="return", compile=args.compile and name == "gpomdp")
+                               metric="return", compile=args.compile)
         res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
                          resume=args.resume, progress=name if args.progress else False)
         walls[name] = (runner.wall_s, res.steps)
@@ -133,7 +141,8 @@ def main(args: Args) -> dict:
             f"K for both algorithms); GPOMDP online (lambda {args.gpomdp_lmbda}, "
             f"alpha {args.gpomdp_alpha}) in {walls['gpomdp'][0]:.0f} s ({walls['gpomdp'][1]} batched steps); NAC with "
             f"LSTD-Q(lambda) (lambda {args.nac_lmbda}, alpha {args.nac_alpha}, gamma {args.nac_gamma}, beta "
-            f"{args.nac_beta}, epsilon {args.nac_epsilon:.5f} rad, 11 quadratic critic features) in "
+            f"{args.nac_beta}, epsilon {args.nac_epsilon:.5f} rad against w {args.nac_lag} transition(s) earlier, "
+            f"11 quadratic critic features, {args.nac_solver} solve) in "
             f"{walls['nac'][0]:.0f} s ({walls['nac'][1]} batched steps). Env: eq. 6.4, Q = diag(1.25, 1, 12, 0.25), "
             f"R = 0.01, actions clipped to [-1, 1], starts U(-0.05, 0.05)^4, 200-step cap (SPEC 2.2).")
     return write_results(out, recipe="cartpole", seed=args.seed, results=results, references=refs,

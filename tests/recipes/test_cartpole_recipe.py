@@ -10,7 +10,7 @@ def test_tiny_run_writes_every_output(tmp_path, load_recipe, summary_schema):
     KEYS, ALGO_KEYS = summary_schema
     cp = load_recipe("cartpole")
     args = cp.parse_args(cp.Args, ["--runs", "3", "--episodes", "5", "--seed", "2", "--out", str(tmp_path),
-                                   "--reference-starts", "500", "--no-progress"])
+                                   "--reference-starts", "500", "--no-progress", "--no-compile"])
     summary = cp.main(args)
     names = {p.name for p in tmp_path.iterdir()}
     assert {"summary.json", "curves.npz", "report.md", "fig40_gpomdp.png", "fig41_nac.png", "fig42_compare.png",
@@ -31,6 +31,7 @@ def test_tiny_run_writes_every_output(tmp_path, load_recipe, summary_schema):
                                  "nac": {"final_mean": -1.0, "episodes_to_converge": 8e2}}
     md = (tmp_path / "report.md").read_text()
     assert "| gpomdp |" in md and "| nac |" in md and "LQR optimum" in md
+    assert "lu solve" in md and "against w 1 transition(s) earlier" in md   # the NAC critic as run
 
 
 def test_cli_help_lists_field_docstrings(capsys, load_recipe):
