@@ -26,3 +26,16 @@ def test_training_benchmark_smoke(tmp_path):
     cases = json.loads(out.read_text())["throughput"]
     assert {"gpomdp/mountain_car", "gpomdp/cartpole", "nac/cartpole"} <= {c["case"] for c in cases}
     assert all(set(c["run_steps_per_s"]) == {"1", "2"} and min(c["run_steps_per_s"].values()) > 0 for c in cases)
+
+
+def test_training_benchmark_expects_the_cartpole_wall_time_from_its_rates(tmp_path):
+    out = tmp_path / "training.json"
+    _run(BENCH / "training.py", "--runs", 100, "--steps", 4, "--repeats", 1, "--out", out,
+         "--cases", "gpomdp/cartpole", "nac/cartpole")
+    result = json.loads(out.read_text())
+    rows = {r["case"]: r for r in result["throughput"]}
+    # 2000 episodes x 200 steps per learner at the measured N = 100 rate, plus each warm-up
+    expected = sum(2000 * 200 * 100 / rows[c]["run_steps_per_s"]["100"] + rows[c]["warm_up_s"]["100"]
+                   for c in ("gpomdp/cartpole", "nac/cartpole"))
+    assert set(result["cartpole_full_preset_expected_s"]) == {"eager"}
+    assert abs(result["cartpole_full_preset_expected_s"]["eager"] - expected) < 1e-6 * expected
