@@ -1,15 +1,21 @@
-"""Env steps per second of ``CableTrackingEnv`` at N = 1, 100, 1000, and what that means for the
-6.2 experiment's wall time.
+"""Env steps per second of ``CableTrackingEnv`` at N = 1, 100, 1000, the 6.2 recipe's whole batched
+step (act, env, learn, record) at N = 100, and what that means for the 6.2 experiment's wall time.
 
 For each N the env is stepped (a) through TorchRL (``env.step_and_maybe_reset``: step, step_mdp and
 partial resets) and (b) through the raw ``transition`` with a ``torch.where`` restart of finished
 vehicles from pre-drawn start states (the ``BatchedRunner`` path; with ``--compile`` also
-``torch.compile``'d, as the recipes run at full scale), in the simulator and with the reality gap. Actions are pre-drawn U(-1, 1). Each measurement is repeated ``--repeats`` times,
-interleaved, and the best rate is kept (the machine is shared; timing from ``throughput.py``). The env-only lower bound of the full 6.2 experiment
-is ``2 approximators x 2000 episodes x 150 steps`` batched steps of N = 100 runs at the raw rate
-(compiled when measured; learner time and early terminations not counted). Prints a table, writes ``cable_tracking.json``.
+``torch.compile``'d), in the simulator and with the reality gap. Actions are pre-drawn U(-1, 1).
+Then ``BatchedRunner._step`` of the recipe's two learners (GPOMDP on the 4-3-2 ANN and on the
+barycentric sub-policies, ``training.cable``) at N = ``--runner-runs``: eager, and with
+``--compile`` compiled as the runner does (``compile=True``) and with inductor's C++ wrapper
+(``cpp_wrapper``, as ``recipes/cable_tracking_sim.py`` runs it). Each measurement is repeated
+``--repeats`` times, interleaved, and the best rate is kept (the machine is shared; timing from
+``throughput.py``): compare ratios within one run. The expected full 6.2 wall time is
+``2 approximators x 2000 episodes x 150 steps`` (the most batched steps a run can need) at the
+fastest measured runner rate of each approximator, plus the measured compile warm-ups. Prints
+tables, writes ``cable_tracking.json``.
 
-    python benchmarks/cable_tracking.py --out benchmarks/results
+    python benchmarks/cable_tracking.py --compile --out benchmarks/results
 """
 
 from __future__ import annotations
@@ -20,11 +26,16 @@ import time
 from pathlib import Path
 
 import torch
+import torch._inductor.config  # the cpp_wrapper option of the runner rows
 
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv, RealityGap
 from auv_torchrl.envs.cable_tracking.env import START_UNIFORMS
 from auv_torchrl.io import write_json
-from throughput import _best, torchrl_stepper  # benchmarks/throughput.py: interleaved best-of timing, TorchRL stepping
+from auv_torchrl.modules import ANN, GaussianHead
+from auv_torchrl.training.cable import Observed, RunnerTask, barycentric_sub_policies
+from auv_torchrl.training.learners import OnlineGPOMDP
+from auv_torchrl.training.runner import BatchedRunner, init_streams
+from throughput import _best, _rate, torchrl_stepper  # benchmarks/throughput.py: interleaved best-of timing, TorchRL stepping
 
 POOL = 64  # pre-drawn action batches, cycled
 
@@ -58,14 +69,36 @@ def raw_path(n: int, gap: bool, compiled: bool = False):
     return step
 
 
+SIM_6_2_STEPS = 2000 * 150  # batched steps per approximator at most (2000 episodes of at most 150 steps)
+RUNNER_MODES = ("eager", "compiled", "compiled_cpp_wrapper")
+
+
+def runner_path(mean: str, runs: int, mode: str, warmups: dict):
+    """``BatchedRunner._step`` of the 6.2 recipe's GPOMDP learner around ``mean`` (``"ann"`` or
+    ``"barycentric"``) at ``runs`` runs; the first compile warm-up (first step) goes into ``warmups``."""
+    task = RunnerTask(CableTrackingEnv(batch_size=(runs, 1), reward="discrete"))
+    net = (ANN(4, 3, 2, batch_shape=(runs,), streams=init_streams(runs, 0)) if mean == "ann"
+           else barycentric_sub_policies(runs, 10, 1.0, init_streams(runs, 0)))
+    learner = Observed(OnlineGPOMDP(GaussianHead(net, 0.1), 0.98, 0.001))
+    runner = BatchedRunner(task, learner, runs=runs, episodes=2000, metric="return", compile=mode != "eager")
+    torch._dynamo.reset()  # else a new runner reuses the last one's compiled step (its guards pass)
+    t0 = time.perf_counter()
+    with torch._inductor.config.patch(cpp_wrapper=mode == "compiled_cpp_wrapper"):
+        runner._step()  # compiles here, under the mode's inductor configuration
+    warmups.setdefault((mean, mode), time.perf_counter() - t0)
+    return runner._step
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="folder of cable_tracking.json")
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 100, 1000], help="batch sizes N")
+    parser.add_argument("--sizes", type=int, nargs="*", default=[1, 100, 1000], help="batch sizes N (none: runner rows only)")
     parser.add_argument("--seconds", type=float, default=1.0, help="timed seconds per measurement")
     parser.add_argument("--repeats", type=int, default=2, help="repeats; the best rate is kept")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--compile", action="store_true", help="also time the torch.compile'd raw path (~30 s warm-up per row)")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time the torch.compile'd raw path and runner step (~1 min warm-up each)")
+    parser.add_argument("--runner-runs", type=int, default=100, help="runs N of the runner-step rows (6.2: 100)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -85,16 +118,43 @@ def main() -> None:
         print(f"{r['N']:>6}{'yes' if r['reality_gap'] else 'no':>6}{r['torchrl_steps_per_s']:>22.4g}"
               f"{r['raw_steps_per_s']:>18.4g}{r['raw_batched_steps_per_s']:>22.4g}"
               f"{format(r['compiled_steps_per_s'], '.4g') if r['compiled_steps_per_s'] else '-':>22}")
+    modes = RUNNER_MODES if args.compile else RUNNER_MODES[:1]
+    warmups, runner_rows = {}, []
+    for mean in ("ann", "barycentric"):
+        # a fresh runner (compiled anew, from inductor's cache after the first) per mode and repeat:
+        # runners share the compiled code of their step, so each mode must own it while measured
+        best = dict.fromkeys(modes, 0.0)
+        for _ in range(args.repeats):
+            for m in modes:
+                best[m] = max(best[m], _rate(runner_path(mean, args.runner_runs, m, warmups), 1, args.seconds))
+        runner_rows += [{"mean": mean, "mode": m, "batched_steps_per_s": best[m], "ms_per_step": 1e3 / best[m],
+                         "warmup_s": warmups[(mean, m)]} for m in modes]
+    header = f"{'6.2 runner step, N = ' + str(args.runner_runs):<28}{'mode':>22}{'ms / step':>12}{'x eager':>10}{'warm-up s':>12}"
+    print()
+    print(header)
+    print("-" * len(header))
+    for r in runner_rows:
+        eager = next(e for e in runner_rows if e["mean"] == r["mean"] and e["mode"] == "eager")
+        print(f"{r['mean']:<28}{r['mode']:>22}{r['ms_per_step']:>12.3f}{eager['ms_per_step'] / r['ms_per_step']:>10.2f}"
+              f"{r['warmup_s']:>12.1f}")
+    expected = None
+    if args.runner_runs == 100:
+        fastest = {m: min((r for r in runner_rows if r["mean"] == m), key=lambda r: r["ms_per_step"])
+                   for m in ("ann", "barycentric")}
+        expected = sum(SIM_6_2_STEPS * r["ms_per_step"] / 1e3 + r["warmup_s"] for r in fastest.values())
+        print(f"6.2 at full scale (2 x 2000 episodes x <= 150 steps at N = 100, "
+              f"{' and '.join(r['mode'] for r in fastest.values())}): <= {expected / 60:.1f} min expected")
     at100 = [r for r in rows if r["N"] == 100 and not r["reality_gap"]]
     estimate = None
     if at100:
         rate = at100[0]["compiled_steps_per_s"] or at100[0]["raw_steps_per_s"]
-        estimate = 2 * 2000 * 150 / (rate / 100)
+        estimate = 2 * SIM_6_2_STEPS / (rate / 100)
         print(f"6.2 at full scale, env only (2 x 2000 episodes x 150 steps at N = 100): >= {estimate / 60:.1f} min")
     meta = {"torch": torch.__version__, "threads": args.threads, "seconds_per_measurement": args.seconds,
             "repeats": args.repeats, "machine": platform.platform(), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     path = write_json(args.out / "cable_tracking.json",
-                      {"meta": meta, "rows": rows, "sim_6_2_env_only_lower_bound_s": estimate})
+                      {"meta": meta, "rows": rows, "runner_rows": runner_rows, "sim_6_2_env_only_lower_bound_s": estimate,
+                       "sim_6_2_expected_s": expected})
     print(f"wrote {path}")
 
 
