@@ -8,7 +8,8 @@ vehicles from pre-drawn start states (the ``BatchedRunner`` path; with ``--compi
 Then ``BatchedRunner._step`` of the recipe's two learners (GPOMDP on the 4-3-2 ANN and on the
 barycentric sub-policies, ``training.cable``) at N = ``--runner-runs``: eager, and with
 ``--compile`` compiled as the runner does (``compile=True``) and with inductor's C++ wrapper
-(``cpp_wrapper``, as ``recipes/cable_tracking_sim.py`` runs it). Each measurement is repeated
+(``cpp_wrapper``, as ``recipes/cable_tracking_sim.py`` runs it), and its pieces alone (the env
+transition, the start states the runner draws every step, each learner's act + update). Each measurement is repeated
 ``--repeats`` times, interleaved, and the best rate is kept (the machine is shared; timing from
 ``throughput.py``): compare ratios within one run. The expected full 6.2 wall time is
 ``2 approximators x 2000 episodes x 150 steps`` (the most batched steps a run can need) at the
@@ -73,13 +74,28 @@ SIM_6_2_STEPS = 2000 * 150  # batched steps per approximator at most (2000 episo
 RUNNER_MODES = ("eager", "compiled", "compiled_cpp_wrapper")
 
 
-def runner_path(mean: str, runs: int, mode: str, warmups: dict):
-    """``BatchedRunner._step`` of the 6.2 recipe's GPOMDP learner around ``mean`` (``"ann"`` or
-    ``"barycentric"``) at ``runs`` runs; the first compile warm-up (first step) goes into ``warmups``."""
+def recipe_parts(mean: str, runs: int):
+    """The 6.2 recipe's task and GPOMDP learner around ``mean`` (``"ann"`` or ``"barycentric"``)."""
     task = RunnerTask(CableTrackingEnv(batch_size=(runs, 1), reward="discrete"))
     net = (ANN(4, 3, 2, batch_shape=(runs,), streams=init_streams(runs, 0)) if mean == "ann"
            else barycentric_sub_policies(runs, 10, 1.0, init_streams(runs, 0)))
-    learner = Observed(OnlineGPOMDP(GaussianHead(net, 0.1), 0.98, 0.001))
+    return task, Observed(OnlineGPOMDP(GaussianHead(net, 0.1), 0.98, 0.001))
+
+
+def _compiled(fn, mode: str):
+    """``fn`` run eagerly, or compiled (and compiled now) under ``mode``'s inductor configuration."""
+    if mode == "eager":
+        return fn
+    fn = torch.compile(fn, dynamic=False)
+    with torch._inductor.config.patch(cpp_wrapper=mode == "compiled_cpp_wrapper"):
+        fn()
+    return fn
+
+
+def runner_path(mean: str, runs: int, mode: str, warmups: dict):
+    """``BatchedRunner._step`` of the 6.2 recipe at ``runs`` runs; the first compile warm-up (first
+    step) goes into ``warmups``."""
+    task, learner = recipe_parts(mean, runs)
     runner = BatchedRunner(task, learner, runs=runs, episodes=2000, metric="return", compile=mode != "eager")
     torch._dynamo.reset()  # else a new runner reuses the last one's compiled step (its guards pass)
     t0 = time.perf_counter()
@@ -87,6 +103,26 @@ def runner_path(mean: str, runs: int, mode: str, warmups: dict):
         runner._step()  # compiles here, under the mode's inductor configuration
     warmups.setdefault((mean, mode), time.perf_counter() - t0)
     return runner._step
+
+
+def piece_paths(runs: int, mode: str) -> dict:
+    """The pieces of one runner step at ``runs`` runs, each alone (compiled alone under ``mode``): the
+    env transition (PIDs, thrusters, RK4, camera, rewards), the candidate start states the runner
+    draws every step, and each learner's act + update on a fixed transition."""
+    torch._dynamo.reset()
+    task, _ = recipe_parts("ann", runs)
+    u = torch.rand(runs, 1, 2 + START_UNIFORMS, generator=torch.Generator().manual_seed(0))
+    state = task.start_states(u[..., 2:])
+    action = u[..., :2] * 2 - 1
+    nxt, reward, terminated = task.transition(state, action)
+    active = torch.ones(runs, dtype=torch.bool)
+    pieces = {"env transition": lambda: task.transition(state, action),
+              "start states": lambda: task.start_states(u[..., 2:])}
+    for mean in ("ann", "barycentric"):
+        learner = recipe_parts(mean, runs)[1]
+        pieces[f"{mean} act + update"] = lambda learner=learner: learner.update(
+            state, learner.act(state, u[..., :2]), reward[..., 0], nxt, terminated[..., 0], terminated[..., 0], active)
+    return {k: _compiled(f, mode) for k, f in pieces.items()}
 
 
 def main() -> None:
@@ -129,6 +165,21 @@ def main() -> None:
                 best[m] = max(best[m], _rate(runner_path(mean, args.runner_runs, m, warmups), 1, args.seconds))
         runner_rows += [{"mean": mean, "mode": m, "batched_steps_per_s": best[m], "ms_per_step": 1e3 / best[m],
                          "warmup_s": warmups[(mean, m)]} for m in modes]
+    # a fresh set of compiled pieces per mode and repeat, as for the runner
+    piece_rows = {}
+    for _ in range(args.repeats):
+        for m in modes:
+            for name, fn in piece_paths(args.runner_runs, m).items():
+                rate = _rate(fn, 1, args.seconds)
+                piece_rows.setdefault((name, m), {"piece": name, "mode": m, "ms_per_call": 1e3 / rate})
+                piece_rows[(name, m)]["ms_per_call"] = min(piece_rows[(name, m)]["ms_per_call"], 1e3 / rate)
+    piece_rows = list(piece_rows.values())
+    header = f"{'6.2 step pieces, N = ' + str(args.runner_runs):<28}{'mode':>22}{'ms / call':>12}"
+    print()
+    print(header)
+    print("-" * len(header))
+    for r in piece_rows:
+        print(f"{r['piece']:<28}{r['mode']:>22}{r['ms_per_call']:>12.3f}")
     header = f"{'6.2 runner step, N = ' + str(args.runner_runs):<28}{'mode':>22}{'ms / step':>12}{'x eager':>10}{'warm-up s':>12}"
     print()
     print(header)
@@ -153,7 +204,7 @@ def main() -> None:
     meta = {"torch": torch.__version__, "threads": args.threads, "seconds_per_measurement": args.seconds,
             "repeats": args.repeats, "machine": platform.platform(), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     path = write_json(args.out / "cable_tracking.json",
-                      {"meta": meta, "rows": rows, "runner_rows": runner_rows, "sim_6_2_env_only_lower_bound_s": estimate,
+                      {"meta": meta, "rows": rows, "runner_rows": runner_rows, "piece_rows": piece_rows, "sim_6_2_env_only_lower_bound_s": estimate,
                        "sim_6_2_expected_s": expected})
     print(f"wrote {path}")
 

@@ -1,7 +1,7 @@
 """Thesis 6.2: GPOMDP on the simulated Ictineu cable-tracking task, the 4-3-2 ANN against two
 10 x 10-cell barycentric sub-policies.
 
-    python recipes/cable_tracking_sim.py --out results/cable_tracking_sim   # full: 2 x 100 runs x 2000 episodes
+    python recipes/cable_tracking_sim.py --out results/cable_tracking_sim   # full: 2 x 100 runs x 2000 episodes, ~11 min
     python recipes/cable_tracking_sim.py --quick --out /tmp/cts             # about a minute
 
 Metric: the discrete reward per episode (6.2.1: 0 in the zone, -1 elsewhere in the image, -10 when

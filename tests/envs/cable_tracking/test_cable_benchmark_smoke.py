@@ -19,4 +19,6 @@ def test_cable_benchmark_script_smoke(tmp_path):
     assert result["sim_6_2_env_only_lower_bound_s"] is None  # only estimated when N = 100 is measured
     assert [(r["mean"], r["mode"]) for r in result["runner_rows"]] == [("ann", "eager"), ("barycentric", "eager")]
     assert all(r["ms_per_step"] == 1e3 / r["batched_steps_per_s"] for r in result["runner_rows"])
+    assert {r["piece"] for r in result["piece_rows"]} == {"env transition", "start states", "ann act + update",
+                                                          "barycentric act + update"}
     assert result["sim_6_2_expected_s"] is None  # only expected from runner rows at the recipe's N = 100
