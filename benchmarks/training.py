@@ -1,9 +1,10 @@
 """Training throughput of the batched online learners, and the wall time of the recipes.
 
     python benchmarks/training.py                    # run-steps/s at N = 1, 10, 100, 1000 runs
-    python benchmarks/training.py --runs 100 --compile --cases gpomdp/cartpole nac/cartpole
-                                                     # eager vs torch.compile'd, and the expected wall
-                                                     # time of the cart-pole recipe's full preset
+    python benchmarks/training.py --runs 100 --compile --cpp-wrapper --cases gpomdp/cartpole nac/cartpole
+                                                     # eager vs torch.compile'd (also with inductor's C++
+                                                     # wrapper, as recipes/cartpole.py runs), and the
+                                                     # expected wall time of the cart-pole full preset
     python benchmarks/training.py --recipes          # also time each recipe's full preset (long)
     python benchmarks/training.py --from-results     # also read the stepping times of finished full runs
                                                      # from results/*/checkpoints (no rerun)
@@ -55,23 +56,29 @@ def _runner(case: str, n: int, compile: bool) -> BatchedRunner:
     learner = (OnlineGPOMDP(policy, 0.9, 0.01) if case == "gpomdp/cartpole" else
                OnlineNAC(policy, QuadraticFeatures(4), lmbda=0.8, alpha=0.01, gamma=0.95, beta=0.9,
                          epsilon=math.pi / 180, solver="lu", dtype=torch.float64))  # as recipes/cartpole.py
-    # the recipe's 2000 episodes: the compiled step rewrites the [runs, episodes] curve table
+    # the recipe's 2000 episodes (size of the [runs, episodes] curve table the step writes into)
     return BatchedRunner(CartPoleEnv(), learner, runs=n, episodes=CARTPOLE_EPISODES, metric="return",
                          compile=compile)
 
 
-def throughput(case: str, n: int, steps: int, repeats: int, compile: bool = False) -> tuple[float, float]:
+MODES = {"eager": (False, False), "compiled": (True, False), "compiled+cpp": (True, True)}
+
+
+def throughput(case: str, n: int, steps: int, repeats: int, mode: str = "eager") -> tuple[float, float]:
     """Best run-steps per second over ``repeats`` timings of ``steps`` batched steps, and the warm-up
-    (first ``block`` steps, compilation included) in seconds."""
+    (first ``block`` steps, compilation included) in seconds. ``mode``: a key of ``MODES``
+    (compiled+cpp: inductor's C++ wrapper calls the compiled kernels)."""
+    compile, cpp_wrapper = MODES[mode]
     runner = _runner(case, n, compile)
-    t0 = time.perf_counter()
-    runner.run(until_step=runner.block)
-    warm = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(repeats):
-        start, t0 = runner.step_count, time.perf_counter()
-        runner.run(until_step=start + steps)
-        best = min(best, time.perf_counter() - t0)
+    with torch._inductor.config.patch(cpp_wrapper=cpp_wrapper):
+        t0 = time.perf_counter()
+        runner.run(until_step=runner.block)
+        warm = time.perf_counter() - t0
+        best = math.inf
+        for _ in range(repeats):
+            start, t0 = runner.step_count, time.perf_counter()
+            runner.run(until_step=start + steps)
+            best = min(best, time.perf_counter() - t0)
     return n * steps / best, warm
 
 
@@ -79,10 +86,10 @@ def cartpole_wall_estimate(rows: list[dict]) -> dict[str, float]:
     """Expected stepping time of the cart-pole recipe's full preset (100 runs, both learners) per mode,
     from the measured N = 100 rates: CARTPOLE_STEPS / batched steps per second + warm-up, summed."""
     out = {}
-    for compiled in (False, True):
-        got = {r["case"]: r for r in rows if r["compiled"] == compiled and 100 in r["run_steps_per_s"]}
+    for mode in MODES:
+        got = {r["case"]: r for r in rows if r["mode"] == mode and 100 in r["run_steps_per_s"]}
         if {"gpomdp/cartpole", "nac/cartpole"} <= set(got):
-            out["compiled" if compiled else "eager"] = sum(
+            out[mode] = sum(
                 CARTPOLE_STEPS * 100 / got[c]["run_steps_per_s"][100] + got[c]["warm_up_s"][100]
                 for c in ("gpomdp/cartpole", "nac/cartpole"))
     return out
@@ -114,6 +121,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=512, help="batched steps per timing")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compile", action="store_true", help="also time the torch.compile'd transition")
+    ap.add_argument("--cpp-wrapper", action="store_true",
+                    help="also time it compiled with inductor's C++ wrapper (as the cart-pole and 6.2 recipes)")
     ap.add_argument("--cases", nargs="+", default=CASES, choices=CASES)
     ap.add_argument("--recipes", action="store_true", help="time each recipe's full preset (tens of minutes)")
     ap.add_argument("--from-results", action="store_true",
@@ -121,18 +130,18 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "training.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
-    modes = [False, True] if args.compile else [False]
+    modes = ["eager"] + ["compiled"] * args.compile + ["compiled+cpp"] * args.cpp_wrapper
     rows = []
-    print(f"{'learner/env':24s} {'mode':8s} " + " ".join(f"{'N=' + str(n):>12s}" for n in args.runs) + "   run-steps/s")
+    print(f"{'learner/env':24s} {'mode':12s} " + " ".join(f"{'N=' + str(n):>12s}" for n in args.runs) + "   run-steps/s")
     for case in args.cases:
-        for compiled in modes:
+        for mode in modes:
             # QL tables are 81000 cells per run: N = 1000 runs would need gigabytes, so QL stops at 100
-            timed = {n: throughput(case, n, max(32, args.steps // (1 + n // 100)), args.repeats, compiled)
+            timed = {n: throughput(case, n, max(32, args.steps // (1 + n // 100)), args.repeats, mode)
                      for n in args.runs if not (case.startswith("qlearning") and n > 100)}
             rates = {n: r for n, (r, _) in timed.items()}
-            rows.append({"case": case, "compiled": compiled, "run_steps_per_s": rates,
+            rows.append({"case": case, "mode": mode, "compiled": mode != "eager", "run_steps_per_s": rates,
                          "warm_up_s": {n: w for n, (_, w) in timed.items()}})
-            print(f"{case:24s} {'compiled' if compiled else 'eager':8s} "
+            print(f"{case:24s} {mode:12s} "
                   + " ".join(f"{rates[n]:12.0f}" if n in rates else f"{'-':>12s}" for n in args.runs), flush=True)
     result = {"machine": platform.processor() or platform.machine(), "torch": torch.__version__,
               "threads": torch.get_num_threads(), "throughput": rows}

@@ -77,7 +77,7 @@ class Args:
     reference_starts: int = 100_000
     """Monte-Carlo starts for the LQR reference return"""
     compile: bool = True
-    """torch.compile each learner's whole transition (~1 min of warm-up; rounding differs from eager)"""
+    """torch.compile each learner's whole transition, with inductor's C++ wrapper (~1 min of warm-up)"""
     checkpoint_every: int = 50_000
     """batched steps between checkpoints"""
     progress: bool = True
@@ -116,8 +116,10 @@ def main(args: Args) -> dict:
     for name, learner in learners.items():
         runner = BatchedRunner(env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
                                metric="return", compile=args.compile)
-        res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
-                         resume=args.resume, progress=name if args.progress else False)
+        # compiled kernels called from C++ rather than Python (benchmarks/training.py); eager runs unaffected
+        with torch._inductor.config.patch(cpp_wrapper=True):
+            res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
+                             resume=args.resume, progress=name if args.progress else False)
         walls[name] = (runner.wall_s, res.steps)
         K = learner.ops.policy.K.detach()[:, 0]
         notes = (f"final K, median over runs: {[round(v, 1) for v in K.median(0).values.tolist()]} "
