@@ -10,6 +10,16 @@ Metric: steps to the goal per episode (200 when the cap is hit; lower is better)
 QL needs ~1e7 episodes in the thesis, out of reach for 100 runs here: its full preset runs fewer
 runs, each with many envs feeding its one table (a run's episodes are numbered in the order they
 start), for 1e6 episodes per run. ``report.md`` states exactly what ran.
+
+GPOMDP at the thesis's settings does not learn here: with r = -1 on almost every step and no baseline,
+alpha r z is a zero-mean random walk of ~alpha / (1 - lambda) = 5 logit units per action, which
+saturates the softmax within ~100 episodes and freezes each run at a random deterministic policy
+(106-178 steps per run after 5e4 episodes, seed 0). A variant learns:
+
+    python recipes/mountain_car.py --algos gpomdp --baseline -1 --scaled-inputs --alpha 0.01 --episodes 10000
+
+56.5 +- 1.0 steps after 1e4 episodes (100 runs, seed 0; every run under 90); either option alone
+stays above 110 after 3000 episodes.
 """
 
 from __future__ import annotations
@@ -54,7 +64,8 @@ class Args:
     baseline: float = 0.0
     """GPOMDP reward baseline b: steps theta += alpha (r_{t+1} - b) z (2.6.2). 0 is the thesis's update,
     whose noise at alpha 0.1 freezes every run at a random deterministic policy within ~100 episodes;
-    -1 (the per-step reward: 0 per step, +2 at the goal) removes that noise"""
+    -1 (the per-step reward: 0 per step, +2 at the goal) removes that noise (with --scaled-inputs and
+    alpha 0.01 it learns: see the module docstring)"""
     scaled_inputs: bool = False
     """GPOMDP's ANN sees (p, v) mapped affinely onto [-1, 1]^2 (the thesis feeds the raw state, whose v
     spans only +-0.07, so v's weights get ~20x smaller gradients than p's)"""
