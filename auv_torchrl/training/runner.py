@@ -4,11 +4,12 @@ The batch is ``[runs, envs]``: run r owns ``envs`` environment copies (1 for the
 learners; several for tabular QL, which then feed one table per run) and its own random
 streams (``BatchedStreams`` elements ``r * envs .. r * envs + envs - 1``), so a run's curve is the
 same whether it runs alone or among 99 others. Runs move through episodes asynchronously (each
-env resets on its own when its episode ends). A run numbers its episodes in the order they START
+env resets on its own when its episode ends). A run numbers its episodes in the order they start
 (those starting on the same step in env order), so the curve's first slots hold every env's first
 episode, long ones included (numbering by completion would fill them with the short ones); a run
-stops learning and recording once its first ``episodes`` episodes have ended. The step path calls the task's pure-tensor dynamics and the learner's
-tensor-level update: no TensorDict, no Python loop over runs.
+stops learning and recording once its first ``episodes`` episodes have ended. The step path calls
+the task's pure-tensor dynamics and the learner's tensor-level update: no TensorDict, no Python
+loop over runs.
 
 A *task* (episodic dynamics; the benchmark envs ``MountainCarEnv`` and ``CartPoleEnv`` are tasks)
 provides ``max_steps``, ``obs_dim`` (uniforms per start state), ``start_states(u[k, obs_dim]) ->
