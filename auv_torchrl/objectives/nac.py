@@ -38,16 +38,16 @@ class LSTDQ(nn.Module):
 
     ``solver``: how [v, w] = A^-1 b is computed, in float64.
 
-    - ``"ridge"`` (default, kept for existing experiments): Tikhonov-regularised least squares,
+    - ``"lu"`` (default): A^-1 b (eq. 2.51 as written) by LU with partial pivoting after exact power-of-two
+      row and column equilibration; exact to ~cond(A) * 1e-16. Where A is numerically singular
+      (equilibrated pivots below ``rcond`` times the largest, e.g. before D transitions, or A = 0)
+      tau = 0, so the angle test holds the actor.
+    - ``"ridge"`` (the solve of the first experiments, kept to reproduce them): Tikhonov-regularised least squares,
       min |A tau - b|^2 + rho |tau|^2 with rho = ridge * |A|_F^2 / D (+ a float64 tiny), by Cholesky of
       A^T A + rho I: finite for any finite A (tau = 0 when A = 0), but A^-1 b only when cond(A)^2 is
       well below 1 / ridge. The cart-pole's A (11 quadratic features of states ~0.05 beside the
       constant 1) has cond ~1e8: there the ridge dominates, v comes out ~10x too small and w is
       wrong in direction (tests/objectives/test_nac.py, 4-D truth).
-    - ``"lu"``: A^-1 b (eq. 2.51 as written) by LU with partial pivoting after exact power-of-two
-      row and column equilibration; exact to ~cond(A) * 1e-16. Where A is numerically singular
-      (equilibrated pivots below ``rcond`` times the largest, e.g. before D transitions, or A = 0)
-      tau = 0, so the angle test holds the actor.
 
     z, A, b, w_prev are buffers (state_dict), float64 by default (``dtype``): with cond(A) ~1e8,
     float32 statistics already cost ~1e-3 of w in the LU solve (cart-pole, K = K*/2).
@@ -55,7 +55,7 @@ class LSTDQ(nn.Module):
 
     def __init__(self, n_critic: int, n_actor: int, batch_shape=(), lmbda: float = 0.8, gamma: float = 0.95,
                  beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10, lag: int = 1,
-                 dtype: torch.dtype = torch.float64, solver: str = "ridge", rcond: float = 1e-12):
+                 dtype: torch.dtype = torch.float64, solver: str = "lu", rcond: float = 1e-12):
         super().__init__()
         if solver not in SOLVERS:
             raise ValueError(f"solver: must be one of {SOLVERS}, got {solver!r}")
@@ -172,7 +172,7 @@ class NACLoss(EpisodicLoss):
         lmbda, gamma, beta, epsilon: 0.8, 0.95, 0.9, pi/180 in 6.3.3 and 6.4.2.
         ridge: relative Tikhonov weight of the solve (``LSTDQ``).
         lag: compare w with the solution ``lag`` transitions earlier (1: consecutive, 3.5).
-        solver: ``LSTDQ``'s (``"ridge"`` default; ``"lu"`` is A^-1 b also when A is ill-conditioned).
+        solver: ``LSTDQ``'s (``"lu"``, A^-1 b, by default; ``"ridge"`` reproduces the first, biased experiments).
 
     Example:
         >>> loss = NACLoss(PolicyActor(LinearGaussian(4, 1, batch_shape=(100,))), QuadraticFeatures(4))
@@ -200,7 +200,7 @@ class NACLoss(EpisodicLoss):
 
     def __init__(self, actor: nn.Module, critic_features: nn.Module, lmbda: float = 0.8, gamma: float = 0.95,
                  beta: float = 0.9, epsilon: float = math.pi / 180, ridge: float = 1e-10, lag: int = 1,
-                 solver: str = "ridge"):
+                 solver: str = "lu"):
         self._functional = False
         super().__init__()
         self.reduction = "sum"

@@ -125,20 +125,19 @@ class OnlineNAC:
         policy: batched ``LinearGaussian`` (or any policy with ``log_prob_and_score``).
         features: critic basis phi(s) (``QuadraticFeatures(4)``: 11 features, 6.3.3).
         lmbda, alpha, gamma, beta, epsilon: 0.8, 0.01, 0.95, 0.9, pi/180 in 6.3.3.
-        lag, solver: ``LSTDQ``'s (defaults: consecutive w, the ridge solve).
-        dtype: of the critic statistics; default the policy's. ``solver="lu"`` wants float64
-            (cond(A) ~1e8 on the cart-pole).
+        lag, solver: ``LSTDQ``'s (defaults: consecutive w, the LU solve of A^-1 b).
+        dtype: of the critic statistics, float64 by default: cond(A) ~1e8 on the cart-pole.
     """
 
     def __init__(self, policy: nn.Module, features: nn.Module, *, lmbda: float, alpha: float, gamma: float,
-                 beta: float, epsilon: float, lag: int = 1, solver: str = "ridge", dtype: torch.dtype | None = None):
+                 beta: float, epsilon: float, lag: int = 1, solver: str = "lu", dtype: torch.dtype = torch.float64):
         self.ops = _PolicyOps(policy)
         self.n_uniforms = self.ops.n_uniforms
         self.features, self.alpha = features, float(alpha)
         B = torch.Size(policy.batch_shape)
         n_actor = sum(p[(0,) * len(B)].numel() for p in self.ops.params)
         self.lstdq = LSTDQ(features.out_features, n_actor, B, lmbda, gamma, beta, epsilon, lag=lag,
-                           dtype=self.ops.params[0].dtype if dtype is None else dtype, solver=solver)
+                           dtype=dtype, solver=solver)
         self.episode_ended = torch.zeros(B, dtype=torch.bool)
         self.stepped = torch.zeros(B, dtype=torch.long)  # actor steps taken per run (diagnostic)
 

@@ -185,7 +185,7 @@ def test_state_dict_round_trip_resumes_identically():
 def test_input_unchanged_gradient_reaches_only_the_actor_and_bad_input_raises():
     actor = PolicyActor(LinearGaussian(4, 1, learn_sigma=True, batch_shape=(2,)))
     loss = NACLoss(actor, QuadraticFeatures(4), epsilon=math.pi)
-    td = transitions(actor, 2, 8, seed=5)
+    td = transitions(actor, 2, 40, seed=5)  # more transitions than the 16 unknowns: A is invertible
     before = td.clone()
     out = loss(td)
     assert (td == before).all()
