@@ -17,9 +17,6 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import torch
-import torch._inductor.config
-
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv
 from auv_torchrl.envs.cable_tracking.references import mean_returns, proportional_action, zero_action
 from auv_torchrl.modules import ANN, GaussianHead
@@ -88,11 +85,8 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
         runner = BatchedRunner(task, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
                                metric="return", compile=args.compile)
         t0 = time.perf_counter()
-        # compiled kernels called from C++ rather than Python: ~1.5x per step at N = 100
-        # (benchmarks/cable_tracking.py); eager runs are unaffected
-        with torch._inductor.config.patch(cpp_wrapper=True):
-            res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
-                             resume=args.resume, progress=name if args.progress else False)
+        res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
+                         resume=args.resume, progress=name if args.progress else False)
         walls[name], steps[name] = time.perf_counter() - t0, res.steps
         results[name] = AlgoResult(res.curves.numpy(), "reward per episode", False, *THESIS[name],
                                    notes=f"{args.runs} runs x {args.episodes} episodes (thesis 100 x 2000)")

@@ -116,10 +116,8 @@ def main(args: Args) -> dict:
     for name, learner in learners.items():
         runner = BatchedRunner(env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
                                metric="return", compile=args.compile)
-        # compiled kernels called from C++ rather than Python (benchmarks/training.py); eager runs unaffected
-        with torch._inductor.config.patch(cpp_wrapper=True):
-            res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
-                             resume=args.resume, progress=name if args.progress else False)
+        res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
+                         resume=args.resume, progress=name if args.progress else False)
         walls[name] = (runner.wall_s, res.steps)
         K = learner.ops.policy.K.detach()[:, 0]
         notes = (f"final K, median over runs: {[round(v, 1) for v in K.median(0).values.tolist()]} "

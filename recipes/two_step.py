@@ -93,7 +93,7 @@ class Args:
     reference_starts: int = 1000
     """episodes per reference level (proportional controller, no action)"""
     compile: bool = True
-    """torch.compile step 1's batched transition (off in --quick)"""
+    """torch.compile step 1's batched transition, with inductor's C++ wrapper (off in --quick)"""
     checkpoint_every: int = 20_000
     """batched steps between step-1 checkpoints"""
     progress: bool = True

@@ -22,6 +22,7 @@ every run whose ``active[runs]`` flag is set; ``done`` ends the transition's epi
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from dataclasses import dataclass
@@ -91,7 +92,9 @@ class BatchedRunner:
             warm-up). Eager mode is batch-invariant (tested); compiled kernels vectorise over the
             batch and round differently from eager and from other batch sizes, so a compiled run r
             matches run r of another batch size only statistically (``options={"cpp.simdlen": 1}``
-            restores bitwise invariance, checked by hand, at some speed cost).
+            restores bitwise invariance, checked by hand, at some speed cost). Compiled steps run
+            with inductor's C++ wrapper (kernels called from C++, not Python: ~1.5x per step at
+            N = 100, ``benchmarks/cable_tracking.py``, ``benchmarks/training.py``).
     """
 
     def __init__(self, task: Task, learner: Learner, *, runs: int, episodes: int, seed: int = 0,
@@ -122,6 +125,7 @@ class BatchedRunner:
         self.wall_s = 0.0  # time spent stepping, summed over resumed sessions
         self._u = None
         self._rows = torch.arange(runs)[:, None].expand(shape)
+        self.compiled = bool(compile)
         if compile:
             self._transition = torch.compile(self._transition, dynamic=False)
 
@@ -207,15 +211,21 @@ class BatchedRunner:
                    desc=progress if isinstance(progress, str) else None, unit="ep", mininterval=1.0)
         remaining = bool((self.ep_count < self.episodes).any())
         t0 = time.perf_counter() - self.wall_s
+        wrapper = contextlib.nullcontext()
+        if self.compiled:
+            import torch._inductor.config
+
+            wrapper = torch._inductor.config.patch(cpp_wrapper=True)
         try:
-            while remaining and (until_step is None or self.step_count < until_step):
-                self._step()
-                if self.step_count % check_every == 0:
-                    remaining = bool((self.ep_count < self.episodes).any())
-                    bar.update(int(self.ep_count.sum()) - bar.n)
-                if checkpoint is not None and self.step_count % checkpoint_every == 0:
-                    self.wall_s = time.perf_counter() - t0
-                    self.save(checkpoint)
+            with wrapper:  # compiled kernels called from C++ (see compile above)
+                while remaining and (until_step is None or self.step_count < until_step):
+                    self._step()
+                    if self.step_count % check_every == 0:
+                        remaining = bool((self.ep_count < self.episodes).any())
+                        bar.update(int(self.ep_count.sum()) - bar.n)
+                    if checkpoint is not None and self.step_count % checkpoint_every == 0:
+                        self.wall_s = time.perf_counter() - t0
+                        self.save(checkpoint)
         finally:
             bar.close()
             self.wall_s = time.perf_counter() - t0
