@@ -1,6 +1,6 @@
 """Thesis 6.1: value function (tabular Q-learning) versus policy gradient (GPOMDP) on mountain car.
 
-    python recipes/mountain_car.py --out results/mountain_car            # full presets (~30 + ~15 min)
+    python recipes/mountain_car.py --out results/mountain_car            # full presets (GPOMDP ~40 min, QL ~6 min)
     python recipes/mountain_car.py --quick --out /tmp/mc                 # under a minute
 
 Metric: steps to the goal per episode (200 when the cap is hit; lower is better). Figures like
@@ -16,10 +16,10 @@ alpha r z is a zero-mean random walk of ~alpha / (1 - lambda) = 5 logit units pe
 saturates the softmax within ~100 episodes and freezes each run at a random deterministic policy
 (106-178 steps per run after 5e4 episodes, seed 0). A variant learns:
 
-    python recipes/mountain_car.py --algos gpomdp --baseline -1 --scaled-inputs --alpha 0.01 --episodes 10000
+    python recipes/mountain_car.py --algos gpomdp --baseline -1 --scaled-inputs --alpha 0.01 --out results/mountain_car_variant
 
-56.5 +- 1.0 steps after 1e4 episodes (100 runs, seed 0; every run under 90); either option alone
-stays above 110 after 3000 episodes.
+54.6 +- 0.7 steps after 5e4 episodes (56.5 +- 1.0 after 1e4; 100 runs, seed 0; the thesis: ~53 after
+~6e4); either option alone stays above 110 after 3000 episodes.
 """
 
 from __future__ import annotations

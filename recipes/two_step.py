@@ -294,20 +294,27 @@ def step2_report(real: dict, layouts: dict, args: Args) -> str:
     total = real["total"]
     k = max(1, min(5, args.altitude_up_run // 4))
 
-    def mean(a, b):
-        return float(np.mean(total[:, a:b])) if b > a else float("nan")
+    def levels(a, b):  # over tests and runs a..b-1, then the median test (one runaway test moves the mean)
+        if b <= a:
+            return "nan | nan"
+        return f"{np.mean(total[:, a:b]):.2f} | {np.median(np.mean(total[:, a:b], 1)):.2f}"
 
     up, down = args.altitude_up_run, args.altitude_down_run
     lines = ["", "## Step 2 and adaptation (6.4.5, 6.4.6)", "",
-             f"Sway + yaw reward per long run, mean of {args.tests} tests (per test and run: step2.json).", "",
-             "| runs | ours | thesis |", "|---|---|---|",
-             f"| first {k} (transferred policy) | {mean(0, k):.2f} | improves over runs (fig. 51) |",
-             f"| {up - k + 1}-{up} (before the altitude change) | {mean(up - k, up):.2f} | |",
-             f"| {up + 1}-{up + k} (1.2 m) | {mean(up, up + k):.2f} | better, re-adapts within ~10 runs (fig. 55) |",
-             f"| {down - k + 1}-{down} (1.2 m, end) | {mean(down - k, down):.2f} | |",
-             f"| {down + 1}-{down + k} (0.8 m again) | {mean(down, down + k):.2f} | back to the 0.8 m level within ~15 runs |",
-             f"| last {k} | {mean(args.real_runs - k, args.real_runs):.2f} | |", "",
-             "Learned policy (test 0, mean actions) on the layouts of fig. 52 (thesis: tracks all four):", ""]
+             f"Sway + yaw reward per long run over {args.tests} tests (per test and run: step2.json).", "",
+             "| runs | ours (mean) | ours (median test) | thesis |", "|---|---|---|---|",
+             f"| first {k} (transferred policy) | {levels(0, k)} | improves over runs (fig. 51) |",
+             f"| {up - k + 1}-{up} (before the altitude change) | {levels(up - k, up)} | |",
+             f"| {up + 1}-{up + k} (1.2 m) | {levels(up, up + k)} | better, re-adapts within ~10 runs (fig. 55) |",
+             f"| {down - k + 1}-{down} (1.2 m, end) | {levels(down - k, down)} | |",
+             f"| {down + 1}-{down + k} (0.8 m again) | {levels(down, down + k)} | back to the 0.8 m level within ~15 runs |",
+             f"| last {k} | {levels(args.real_runs - k, args.real_runs)} | |", ""]
+    start = np.mean(total[:, :k], 1, keepdims=True)
+    runaway = [(i, int(np.argmax(row))) for i, row in enumerate(total < 10 * start) if row.any()]
+    lines += [("Runaway tests (a run's reward below 10x the test's first runs): "
+               + ", ".join(f"test {i} from run {r + 1}" for i, r in runaway)) if runaway else
+              "No test ran away (every run's reward within 10x of the test's first runs).", "",
+              "Learned policy (test 0, mean actions) on the layouts of fig. 52 (thesis: tracks all four):", ""]
     for name, res in layouts.items():
         lines.append(f"- {name}: {res['end']} after {len(res['theta'])} steps, "
                      f"mean |Theta| {np.mean(np.abs(res['theta'])):.3f} rad, mean |x_g| {np.mean(np.abs(res['x_g'])):.3f}")
