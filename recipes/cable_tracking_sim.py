@@ -13,7 +13,6 @@ the fixed sigma^2 of 6.4 (6.2 gives none); actions are clipped to [-1, 1] by the
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -84,10 +83,9 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
         learner = Observed(OnlineGPOMDP(GaussianHead(mean, args.sigma2), args.lmbda, args.alpha))
         runner = BatchedRunner(task, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
                                metric="return", compile=args.compile)
-        t0 = time.perf_counter()
         res = runner.run(checkpoint=out / "checkpoints" / f"{name}.pt", checkpoint_every=args.checkpoint_every,
                          resume=args.resume, progress=name if args.progress else False)
-        walls[name], steps[name] = time.perf_counter() - t0, res.steps
+        walls[name], steps[name] = runner.wall_s, res.steps  # stepping time, summed over resumed sessions
         results[name] = AlgoResult(res.curves.numpy(), "reward per episode", False, *THESIS[name],
                                    notes=f"{args.runs} runs x {args.episodes} episodes (thesis 100 x 2000)")
     what = (f"Ran: online GPOMDP (Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}) with Gaussian policies "

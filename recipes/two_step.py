@@ -138,10 +138,9 @@ def step1(args: Args, out: Path):
         learner = make(args, args.runs, args.episodes, init_streams(args.runs, args.seed))
         runner = BatchedRunner(task, learner, runs=args.runs, episodes=args.episodes, seed=args.seed,
                                metric="return", compile=args.compile)
-        t0 = time.perf_counter()
         runner.run(checkpoint=out / "checkpoints" / f"step1_{algo}.pt", checkpoint_every=args.checkpoint_every,
                    resume=args.resume, progress=f"step 1 {algo}" if args.progress else False)
-        walls[algo] = time.perf_counter() - t0
+        walls[algo] = runner.wall_s  # stepping time, summed over resumed sessions
         learners[algo] = learner
         curves |= {f"{algo}_{d}": c.numpy() for d, c in learner.curves.items()}
     return curves, learners["nac"], walls
