@@ -1,6 +1,6 @@
 """Thesis 6.1: value function (tabular Q-learning) versus policy gradient (GPOMDP) on mountain car.
 
-    python recipes/mountain_car.py --out results/mountain_car            # full presets (GPOMDP ~40 min, QL ~6 min)
+    python recipes/mountain_car.py --out results/mountain_car            # full presets (GPOMDP ~24 min, QL ~6 min)
     python recipes/mountain_car.py --quick --out /tmp/mc                 # under a minute
 
 Metric: steps to the goal per episode (200 when the cap is hit; lower is better). Figures like
