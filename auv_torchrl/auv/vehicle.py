@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from ..checks import check_finite
 from . import dynamics
 from .controller import VelocityPID
 from .integrators import rk4_step, substeps
@@ -34,10 +35,7 @@ def _check(name: str, x: torch.Tensor, last: int = 6) -> None:
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
     if x.shape[-1:] != (last,):
         raise ValueError(f"{name}: expected shape [..., {last}], got {list(x.shape)}")
-    # reading the values back to Python would split a torch.compile'd graph: a compiled caller
-    # (e.g. an env's step) checks its inputs itself
-    if not torch.compiler.is_compiling() and not torch.isfinite(x).all():
-        raise ValueError(f"{name}: contains NaN or inf")
+    check_finite(**{name: x})
 
 
 def integrate_cm(c, y: torch.Tensor, tau: torch.Tensor, dt_s: float, n_sub: int = 1,

@@ -6,6 +6,7 @@ import math
 
 import torch
 
+from auv_torchrl.checks import check_finite
 from auv_torchrl.random import BatchedStreams
 
 
@@ -18,9 +19,7 @@ def check_input(x: torch.Tensor, in_features: int, batch_shape: torch.Size, name
         raise ValueError(
             f"{name}: expected shape [{', '.join(map(str, batch_shape))}{', ' if nb else ''}..., {in_features}], "
             f"got {list(x.shape)}")
-    # reading the values back would split a torch.compile'd graph (as auv.vehicle._check): skipped there
-    if not torch.compiler.is_compiling() and not torch.isfinite(x).all():
-        raise ValueError(f"{name}: contains NaN or inf")
+    check_finite(**{name: x})
 
 
 def batched_linear(x: torch.Tensor, weight: torch.Tensor, batch_ndim: int) -> torch.Tensor:

@@ -10,6 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from auv_torchrl.checks import check_finite
 from auv_torchrl.objectives._base import EpisodicLoss
 from auv_torchrl.objectives.traces import (actor_parameters, check_rate, linear_surrogate, log_prob, n_per_run,
                                            next_key, per_run_scores, read, unflatten)
@@ -92,11 +93,7 @@ class LSTDQ(nn.Module):
         for name, x, shape in inputs:
             if x.shape != shape:
                 raise ValueError(f"{name}: expected shape {list(shape)}, got {list(x.shape)}")
-        # one host sync per transition, in eager mode only: under torch.compile a data-dependent raise
-        # would split the graph four ways (the runner's envs emit finite states by construction)
-        if not torch.compiler.is_compiling() and not torch.stack([torch.isfinite(x).all() for _, x, _ in inputs]).all():
-            name = next(name for name, x, _ in inputs if not torch.isfinite(x).all())
-            raise ValueError(f"{name}: contains NaN or inf")
+        check_finite(**{name: x for name, x, _ in inputs})
         dt = self.z.dtype
         phi_hat = torch.cat([phi, score], -1).to(dt)
         phi_tilde = torch.cat([phi_next.masked_fill(terminal.unsqueeze(-1), 0.0), torch.zeros_like(score)], -1).to(dt)
