@@ -33,7 +33,7 @@ from auv_torchrl.envs.cable_tracking import CableTrackingEnv, RealityGap
 from auv_torchrl.envs.cable_tracking.env import START_UNIFORMS
 from auv_torchrl.io import write_json
 from auv_torchrl.modules import ANN, GaussianHead
-from auv_torchrl.training.cable import Observed, RunnerTask, barycentric_sub_policies
+from auv_torchrl.training.cable import Observed, barycentric_sub_policies
 from auv_torchrl.training.learners import OnlineGPOMDP
 from auv_torchrl.training.runner import BatchedRunner, init_streams
 from throughput import _best, _rate, torchrl_stepper  # benchmarks/throughput.py: interleaved best-of timing, TorchRL stepping
@@ -76,7 +76,7 @@ RUNNER_MODES = ("eager", "compiled", "compiled_cpp_wrapper")
 
 def recipe_parts(mean: str, runs: int):
     """The 6.2 recipe's task and GPOMDP learner around ``mean`` (``"ann"`` or ``"barycentric"``)."""
-    task = RunnerTask(CableTrackingEnv(batch_size=(runs, 1), reward="discrete"))
+    task = CableTrackingEnv(batch_size=(runs, 1), reward="discrete")
     net = (ANN(4, 3, 2, batch_shape=(runs,), streams=init_streams(runs, 0)) if mean == "ann"
            else barycentric_sub_policies(runs, 10, 1.0, init_streams(runs, 0)))
     return task, Observed(OnlineGPOMDP(GaussianHead(net, 0.1), 0.98, 0.001))

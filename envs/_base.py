@@ -48,6 +48,7 @@ class EpisodicEnv(EnvBase):
         self.register_buffer("start_low", start_low.to(self.device, dtype))
         self.register_buffer("start_high", start_high.to(self.device, dtype))
         self.obs_dim = self.start_low.numel()
+        self.start_uniforms = self.obs_dim  # a BatchedRunner task: one uniform per state component
         # the streams' CPU generators are the same on every device; start_states moves their draws
         self._streams = BatchedStreams(self.batch_size, 0, block=_STREAM_BLOCK, dtype=torch.float64)
         self._set_seed(seed)

@@ -19,7 +19,7 @@ from pathlib import Path
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv
 from auv_torchrl.envs.cable_tracking.references import mean_returns, proportional_action, zero_action
 from auv_torchrl.modules import ANN, GaussianHead
-from auv_torchrl.training.cable import Observed, RunnerTask, barycentric_sub_policies
+from auv_torchrl.training.cable import Observed, barycentric_sub_policies
 from auv_torchrl.training.cli import parse_args
 from auv_torchrl.training.learners import OnlineGPOMDP
 from auv_torchrl.training.plots import plot_learning_curves
@@ -72,7 +72,7 @@ THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPE
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
     """Both approximators' learning curves, the reference levels and what was run."""
     out = Path(args.out)
-    task = RunnerTask(CableTrackingEnv(batch_size=(args.runs, 1), reward="discrete"))
+    task = CableTrackingEnv(batch_size=(args.runs, 1), reward="discrete")
     refs = {"proportional controller": mean_returns(proportional_action, args.reference_starts, args.seed)["reward"],
             "no action": mean_returns(zero_action, args.reference_starts, args.seed)["reward"]}
     means = {"gpomdp_ann": ANN(4, args.hidden, 2, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)),

@@ -112,7 +112,7 @@ class GPOMDPTask:
 
     def __init__(self, env: MountainCarEnv, b: float = 0.0, scaled: bool = False):
         low, high = torch.tensor([P_MIN, V_MIN]), torch.tensor([P_MAX, V_MAX])
-        self.env, self.b, self.max_steps, self.obs_dim = env, float(b), env.max_steps, env.obs_dim
+        self.env, self.b, self.max_steps, self.start_uniforms = env, float(b), env.max_steps, env.start_uniforms
         self.center, self.half = ((high + low) / 2, (high - low) / 2) if scaled else (torch.zeros(2), torch.ones(2))
 
     def start_states(self, u):

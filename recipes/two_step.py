@@ -36,7 +36,7 @@ from auv_torchrl.envs.cable_tracking.references import mean_returns, proportiona
 from auv_torchrl.modules import GaussianHead, LinearGaussian, QuadraticFeatures  # noqa: E402
 from auv_torchrl.random import BatchedStreams  # noqa: E402
 from auv_torchrl import io  # noqa: E402
-from auv_torchrl.training.cable import DOFS, RunnerTask, SubPolicyLearners, sub_policy_mesh  # noqa: E402
+from auv_torchrl.training.cable import DOFS, SubPolicyLearners, sub_policy_mesh  # noqa: E402
 from auv_torchrl.training.cli import parse_args  # noqa: E402
 from auv_torchrl.training.learners import OnlineGPOMDP, OnlineNAC  # noqa: E402
 from auv_torchrl.training.plots import plot_learning_curves  # noqa: E402
@@ -132,7 +132,7 @@ def select_run(state, run: int, copies: int):
 
 def step1(args: Args, out: Path):
     """NAC and GPOMDP sub-policies in the simulator; returns the per-DoF curves and the NAC learner."""
-    task = RunnerTask(CableTrackingEnv(batch_size=(args.runs, 1), reward="continuous"))
+    task = CableTrackingEnv(batch_size=(args.runs, 1), reward="continuous")
     curves, learners, walls = {}, {}, {}
     for algo, make in (("nac", nac_learners), ("gpomdp", gpomdp_learners)):
         learner = make(args, args.runs, args.episodes, init_streams(args.runs, args.seed))

@@ -1,8 +1,9 @@
 """``CableTrackingEnv`` and the online learners as ``BatchedRunner`` pieces (6.2, 6.4).
 
-The runner carries the env's state vector (``RunnerTask``); a learner sees either the whole
-observation (``Observed``: the 4-3-2 ANN of 6.2.2) or each sub-policy its own part of it with its
-own continuous reward (``SubPolicyLearners``: the sway and yaw sub-policies of 6.4.2 - 6.4.3).
+``CableTrackingEnv`` is itself a runner task (``max_steps``, ``start_uniforms``, ``start_states``,
+``transition``): the runner carries the env's state vector (the observation in its first 4
+columns); a learner sees either the whole observation (``Observed``: the 4-3-2 ANN of 6.2.2) or
+each sub-policy its own part of it with its own continuous reward (``SubPolicyLearners``: the sway and yaw sub-policies of 6.4.2 - 6.4.3).
 ``SubPolicyMeans`` joins two 2-D means into one (a_sway, a_yaw) mean (the barycentric
 sub-policies of 6.2.3, trained on the shared discrete reward).
 
@@ -10,11 +11,11 @@ Example (6.2.3's barycentric GPOMDP, two runs of two episodes)::
 
     from auv_torchrl.envs.cable_tracking import CableTrackingEnv
     from auv_torchrl.modules import GaussianHead
-    from auv_torchrl.training.cable import Observed, RunnerTask, barycentric_sub_policies
+    from auv_torchrl.training.cable import Observed, barycentric_sub_policies
     from auv_torchrl.training.learners import OnlineGPOMDP
     from auv_torchrl.training.runner import BatchedRunner
 
-    task = RunnerTask(CableTrackingEnv(batch_size=(2, 1)))
+    task = CableTrackingEnv(batch_size=(2, 1))
     learner = Observed(OnlineGPOMDP(GaussianHead(barycentric_sub_policies(2, 10, 1.0), 0.1), 0.98, 0.001))
     curves = BatchedRunner(task, learner, runs=2, episodes=2, metric="return").run().curves
 """
@@ -25,26 +26,12 @@ import torch
 from torch import nn
 
 from ..envs.cable_tracking import CableTrackingEnv
-from ..envs.cable_tracking.env import DOF_OBS, OBS_BOUNDS, START_UNIFORMS
+from ..envs.cable_tracking.env import DOF_OBS, OBS_BOUNDS
 from ..modules import BarycentricInterpolator, uniform_mesh
 from ..random import BatchedStreams
 
 DOFS = tuple(DOF_OBS)
 """The sub-policies, in the order of their actions (a_sway, a_yaw)."""
-
-
-class RunnerTask:
-    """A ``CableTrackingEnv`` as a ``BatchedRunner`` task: the runner carries the env's state vector
-    (the observation in its first 4 columns); ``obs_dim`` is the runner's count of start uniforms."""
-
-    def __init__(self, env: CableTrackingEnv):
-        self.env, self.max_steps, self.obs_dim = env, env.max_steps, START_UNIFORMS
-
-    def start_states(self, u: torch.Tensor) -> torch.Tensor:
-        return self.env.start_states(u)
-
-    def transition(self, state: torch.Tensor, action: torch.Tensor):
-        return self.env.transition(state, action)
 
 
 class Observed:

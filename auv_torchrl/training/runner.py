@@ -12,8 +12,8 @@ the task's pure-tensor dynamics and the learner's tensor-level update: no Tensor
 loop over runs.
 
 A *task* (episodic dynamics; the benchmark envs ``MountainCarEnv`` and ``CartPoleEnv`` are tasks)
-provides ``max_steps``, ``obs_dim`` (uniforms per start state), ``start_states(u[k, obs_dim]) ->
-state[k, obs_dim]`` and ``transition(state, action) -> (next_state, reward[..., 1],
+provides ``max_steps``, ``start_uniforms`` (uniforms per start state), ``start_states(u[k, start_uniforms]) ->
+state`` and ``transition(state, action) -> (next_state, reward[..., 1],
 terminated[..., 1])``. A *learner* provides ``n_uniforms`` (uniforms per action), ``act(obs, u[runs, envs, n_uniforms]) ->
 action``, ``update(obs, action, reward, next_obs, terminated, done, active)`` (one online step of
 every run whose ``active[runs]`` flag is set; ``done`` ends the transition's episode) and
@@ -40,7 +40,7 @@ METRICS = ("steps", "return")
 
 class Task(Protocol):
     max_steps: int
-    obs_dim: int
+    start_uniforms: int
 
     def start_states(self, u: torch.Tensor) -> torch.Tensor: ...
 
@@ -105,7 +105,7 @@ class BatchedRunner:
                 raise ValueError(f"{name}: must be >= 1, got {v}")
         if metric not in METRICS:
             raise ValueError(f"metric: must be one of {METRICS}, got {metric!r}")
-        per_step = learner.n_uniforms + task.obs_dim
+        per_step = learner.n_uniforms + task.start_uniforms
         if block * per_step > 4096:
             raise ValueError(f"block: {block} steps x {per_step} uniforms exceed the stream block 4096")
         self.task, self.learner = task, learner
@@ -113,7 +113,7 @@ class BatchedRunner:
         self.seed, self.first_run = seed, first_run
         self.streams = BatchedStreams((runs, envs), 2 * seed, first=first_run * envs)
         shape = (runs, envs)
-        self.obs = task.start_states(self.streams.uniform(task.obs_dim))
+        self.obs = task.start_states(self.streams.uniform(task.start_uniforms))
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_ret = torch.zeros(shape, dtype=torch.float64)
         self.ep_count = torch.zeros(runs, dtype=torch.long)  # recorded episodes per run
@@ -172,7 +172,7 @@ class BatchedRunner:
         episode ends), so the step needs no host sync and each stream stays per-run."""
         k = self.step_count % self.block
         if k == 0:
-            self._u = self.streams.uniform(self.block, self.learner.n_uniforms + self.task.obs_dim)
+            self._u = self.streams.uniform(self.block, self.learner.n_uniforms + self.task.start_uniforms)
         self._transition(self._u[:, :, k])
         self.step_count += 1
 

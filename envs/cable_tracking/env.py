@@ -226,6 +226,7 @@ class CableTrackingEnv(EnvBase):
             raise TypeError(f"layout: expected a CableLayout or a layout name, got {type(layout).__name__}")
         self.reward_mode = reward
         self.dt_s, self.max_steps = float(dt_s), int(max_steps)
+        self.start_uniforms = START_UNIFORMS  # a BatchedRunner task (training.cable)
         self.long_run, self.long_run_max_steps = bool(long_run), int(long_run_max_steps)
         self.end_margin_m = float(end_margin_m)
         if not 0 <= 2 * self.end_margin_m < self.layout.length_m:

@@ -9,7 +9,7 @@ import torch
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv
 from auv_torchrl.envs.cable_tracking.env import OBS_BOUNDS
 from auv_torchrl.modules import GaussianHead, LinearGaussian, QuadraticFeatures
-from auv_torchrl.training.cable import (Observed, RunnerTask, SubPolicyLearners, barycentric_sub_policies,
+from auv_torchrl.training.cable import (Observed, SubPolicyLearners, barycentric_sub_policies,
                                         sub_policy_mesh)
 from auv_torchrl.training.learners import OnlineNAC
 from auv_torchrl.training.runner import BatchedRunner
@@ -87,7 +87,7 @@ def test_sub_policy_learners_record_each_dof_return():
                          epsilon=math.pi / 180)
 
     learner = SubPolicyLearners(nac(), nac(), 3, 2)
-    task = RunnerTask(CableTrackingEnv(batch_size=(3, 1), reward="continuous"))
+    task = CableTrackingEnv(batch_size=(3, 1), reward="continuous")
     res = BatchedRunner(task, learner, runs=3, episodes=2, seed=1, metric="return").run()
     total = learner.curves["sway"] + learner.curves["yaw"]
     assert torch.allclose(total, res.curves, rtol=1e-5, atol=1e-4)

@@ -12,7 +12,7 @@ class Walk:
     """x' = x + 0.1 a, a in {-1, +1}; ends when |x| >= 1; reward -1 per step."""
 
     max_steps = 30
-    obs_dim = 1
+    start_uniforms = 1
 
     def start_states(self, u):
         return u - 0.5  # [k, 1] uniform in (-0.5, 0.5)
@@ -132,7 +132,7 @@ class Countdown:
     uniform); actions are ignored, so every env's episode lengths follow from its stream alone."""
 
     max_steps = 50
-    obs_dim = 1
+    start_uniforms = 1
 
     def start_states(self, u):
         return (u * 20).ceil()
