@@ -157,7 +157,7 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
                              "curves": torch.full((n, 2, args.real_runs + 1), float("nan"), dtype=torch.float64),
                              "count": torch.zeros(n, dtype=torch.long)})
     streams = BatchedStreams((n, 1), 2 * args.seed + 7, block=1024)
-    traces = {d: [[] for _ in range(n)] for d in ("theta", "x_g", "run")}
+    steps = {d: [] for d in ("theta", "x_g", "run")}  # per step, [tests] each: figs. 47 - 50
     td = env.reset()
     altitude = torch.full((n,), 0.8)
     while bool((learner.count < args.real_runs).any()):
@@ -174,10 +174,10 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
         learner.update(state, action, nxt["reward"], nxt["state"][:, None], nxt["terminated"], nxt["done"],
                        learner.count < args.real_runs)
         obs = nxt["observation"]
-        for i in range(n):  # traces for figs. 47 - 50 (a Python loop on the recording side only)
-            traces["theta"][i].append(float(obs[i, 0]))
-            traces["x_g"][i].append(float(obs[i, 2]))
-            traces["run"][i].append(int(count[i]))
+        steps["theta"].append(obs[:, 0].double())
+        steps["x_g"].append(obs[:, 2].double())
+        steps["run"].append(count)
+    traces = {d: torch.stack(v, -1).numpy() for d, v in steps.items()}  # [tests, steps]
     per_dof = {d: c.numpy() for d, c in learner.curves.items()}
     return {"per_dof": per_dof, "total": per_dof["sway"] + per_dof["yaw"], "traces": traces,
             "actor": {d: learner.learners[d].ops.policy for d in DOFS}}
