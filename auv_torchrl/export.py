@@ -15,14 +15,17 @@ Both files take ``observation [N, in_features]`` (any N >= 1, the policy's dtype
 ``torch.jit.load(path)`` and ``onnxruntime.InferenceSession(path)``.
 
 The exported graphs are traced from the policies' own ``forward`` / ``mode`` code (one piece of code per
-idea), so they leave out the eager-only finiteness check of ``auv_torchrl.checks``: a NaN observation
-gives a NaN action on the robot.
+idea), except for barycentric means: ``lean`` swaps a mesh (or the cable's mesh pair) for ``MeshLookup``,
+the same interpolation (eqs. 3.6-3.7) over tables built from the learned node values, in a fraction of
+the ops of the training module's batched, checked forward. Either way the files leave out the eager-only
+finiteness check of ``auv_torchrl.checks``: a NaN observation gives a NaN action on the robot.
 """
 
 from __future__ import annotations
 
 import copy
 import io as _io
+import math
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -32,6 +35,8 @@ from torch import nn
 
 from . import io
 from .modules.actors import PolicyActor
+from .modules.barycentric import BarycentricInterpolator
+from .modules.gaussian import GaussianHead
 
 FORMATS = ("torchscript", "onnx")
 ONNX_OPSET = 18
@@ -115,6 +120,101 @@ def select_run(module: nn.Module, run: int | tuple[int, ...] | None) -> nn.Modul
     return out.eval().requires_grad_(False)
 
 
+class MeshLookup(nn.Module):
+    """The exported form of one run's barycentric means (3.4.2, eqs. 3.6-3.7): ``G`` meshes of the same
+    dimension N, mesh g reading observation columns ``columns[g]``, their outputs concatenated.
+
+    The same numbers as ``BarycentricInterpolator.forward`` in fewer ops (the robot calls it once per
+    observation): the grid is constant after learning, so each cell's lower nodes, widths and 2^N corner
+    values are one table row; the cell along an axis is the count of interior nodes <= x (the eager
+    ``searchsorted(right=True) - 1`` clamped to the cells), and the row number is one weighted count over
+    all axes (a ``-inf`` threshold carries mesh g's row offset); all meshes are looked up at once; no run
+    dims and no input checks (the eager policy keeps those).
+
+    Args:
+        meshes: unbatched ``BarycentricInterpolator`` s of equal ``in_features`` and ``out_features``.
+        columns: per mesh, the observation columns of its N axes.
+        in_features: the observation's width.
+    """
+
+    def __init__(self, meshes, columns, in_features: int):
+        super().__init__()
+        if not meshes or len(columns) != len(meshes):
+            raise ValueError(f"columns: expected one column list per mesh ({len(meshes)}), got {len(columns)}")
+        n, out = meshes[0].in_features, meshes[0].out_features
+        if any(m.batch_shape or m.in_features != n or m.out_features != out for m in meshes):
+            raise ValueError("meshes: expected unbatched meshes of one in_features and out_features")
+        self.n, self.corner_values = n, (2**n, out)
+        self.in_features, self.out_features, self.batch_shape = int(in_features), len(meshes) * out, torch.Size()
+        nodes = [m.nodes() for m in meshes]
+        dtype = nodes[0][0].dtype
+        cells = max(math.prod(g.numel() - 1 for g in axes) for axes in nodes)
+        k = max(g.numel() for axes in nodes for g in axes) - 1  # interior nodes + the offset slot
+        thresholds = torch.full((len(meshes), n, k), math.inf, dtype=dtype)
+        weights = torch.zeros(len(meshes), n, k, dtype=torch.long)
+        rows = torch.zeros(len(meshes), cells, 2 * n + 2**n * out, dtype=dtype)
+        for r, (m, axes) in enumerate(zip(meshes, nodes)):
+            shape = [g.numel() - 1 for g in axes]
+            strides = torch.tensor([*shape[1:], 1]).flip(0).cumprod(0).flip(0)  # row-major cells
+            thresholds[r, 0, 0], weights[r, 0, 0] = -math.inf, r * cells
+            for d, g in enumerate(axes):
+                thresholds[r, d, 1 : g.numel() - 1], weights[r, d, 1:] = g[1:-1], strides[d]
+            first = torch.cartesian_prod(*[torch.arange(c) for c in shape]).reshape(-1, n)  # each cell's lower node
+            low_node = torch.stack([g[first[:, d]] for d, g in enumerate(axes)], -1)
+            width = torch.stack([(g[1:] - g[:-1])[first[:, d]] for d, g in enumerate(axes)], -1)
+            corner_nodes = ((first.unsqueeze(-2) + m._corners) * m._strides).sum(-1)  # [cells, 2^N]
+            corner_values = m.values.detach().reshape(-1, out)[corner_nodes].flatten(1)
+            rows[r, : first.shape[0]] = torch.cat([low_node, width, corner_values], -1)
+        rows[..., n : 2 * n] += rows[..., n : 2 * n] == 0  # padding rows (never looked up) keep widths 1
+        self.register_buffer("columns", torch.as_tensor(columns, dtype=torch.long).reshape(len(meshes), n))
+        self.register_buffer("low", torch.stack([torch.stack([g[0] for g in axes]) for axes in nodes]))
+        self.register_buffer("high", torch.stack([torch.stack([g[-1] for g in axes]) for axes in nodes]))
+        self.register_buffer("thresholds", thresholds)
+        self.register_buffer("weights", weights)
+        self.register_buffer("rows", rows.flatten(0, 1))
+        self.register_buffer("corners", meshes[0]._corners.bool())
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        n = self.n
+        x = observation[:, self.columns].clamp(self.low, self.high)  # [B, G, N]
+        cell = ((x.unsqueeze(-1) >= self.thresholds) * self.weights).sum((-2, -1))  # table row [B, G]
+        row = self.rows[cell]
+        frac = ((x - row[..., :n]) / row[..., n : 2 * n]).unsqueeze(-2)  # [B, G, 1, N]
+        weight = torch.where(self.corners, frac, 1 - frac).prod(-1)  # barycentric coordinates [B, G, 2^N]
+        values = row[..., 2 * n :].unflatten(-1, self.corner_values)  # [B, G, 2^N, out]
+        return (weight.unsqueeze(-1) * values).sum(-2).flatten(1)
+
+
+def _mesh(module: nn.Module) -> BarycentricInterpolator | None:
+    """The mesh whose output is ``module``'s mean action (a mesh, ``GaussianHead(mesh)``), else None."""
+    while not isinstance(module, BarycentricInterpolator):
+        if isinstance(module, DeterministicPolicy):
+            module = module.policy
+        elif isinstance(module, GaussianHead):
+            module = module.mean
+        else:
+            return None
+    return module
+
+
+def lean(policy: DeterministicPolicy) -> DeterministicPolicy:
+    """``policy`` (one run, from ``select_run``) with its barycentric means as one ``MeshLookup``: a mesh
+    policy (3.4.2) or the cable's barycentric sub-policy pair (6.2.3); any other policy as it is."""
+    from .training.cable import DOF_OBS, DOFS, SubPolicyMeans
+
+    inner = policy.policy
+    if (mesh := _mesh(inner)) is not None:
+        meshes, columns = [mesh], [list(range(mesh.in_features))]
+    elif isinstance(inner, SubPolicyMeans):
+        meshes = [_mesh(getattr(inner, d)) for d in DOFS]
+        columns = [list(range(inner.in_features))[DOF_OBS[d]] for d in DOFS]
+        if any(m is None for m in meshes) or len({(m.in_features, m.out_features) for m in meshes}) != 1:
+            return policy
+    else:
+        return policy
+    return DeterministicPolicy(MeshLookup(meshes, columns, policy.in_features)).eval().requires_grad_(False)
+
+
 def _onnx_searchsorted(sorted_sequence, x, out_int32=False, right=False, side=None, sorter=None):
     """ONNX has no searchsorted: for a 1-D sorted sequence (a mesh axis, ``BarycentricInterpolator``)
     the insertion index is the count of nodes below x (``<= x`` for ``right``)."""
@@ -186,12 +286,13 @@ def export_policy(
     if isinstance(policy, Mapping):
         policy = sub_policies(policy)
     det = select_run(DeterministicPolicy(policy), run)
+    target = lean(det)
     stem = Path(path_stem)
     paths = {}
     if "torchscript" in formats:
-        paths["torchscript"] = io.write_bytes(stem.with_suffix(".pt"), to_torchscript_bytes(det))
+        paths["torchscript"] = io.write_bytes(stem.with_suffix(".pt"), to_torchscript_bytes(target))
     if "onnx" in formats:
-        paths["onnx"] = io.write_bytes(stem.with_suffix(".onnx"), to_onnx_bytes(det))
+        paths["onnx"] = io.write_bytes(stem.with_suffix(".onnx"), to_onnx_bytes(target))
     dtype = str(_example(det).dtype).removeprefix("torch.")
     meta = {
         "policy": type(det.policy).__name__,
