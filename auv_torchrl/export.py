@@ -230,8 +230,8 @@ def _onnx_searchsorted(sorted_sequence, x, out_int32=False, right=False, side=No
 
 
 def _example(policy: DeterministicPolicy) -> torch.Tensor:
-    p = next(policy.parameters(), None)
-    dtype = p.dtype if p is not None else torch.get_default_dtype()
+    tensors = (t for t in (*policy.parameters(), *policy.buffers()) if t.is_floating_point())
+    dtype = next(tensors, torch.empty(())).dtype  # a MeshLookup holds buffers only
     return torch.zeros(2, policy.in_features, dtype=dtype)  # N = 2: torch.export specialises sizes 0 and 1
 
 
