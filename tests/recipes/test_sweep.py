@@ -3,6 +3,15 @@ cart-pole recipe on a local Ray instance."""
 
 import csv
 import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -221,3 +230,103 @@ def test_failed_trials_are_reported_and_the_rest_aggregated(tmp_path):
         scores = [-((alpha - 0.1) ** 2) - r / 100 - s / 1000 for r in range(5) for s in range(3)]
         assert a["runs"] == 15 and a["iqm"] == pytest.approx(st.trim_mean(scores, 0.25))
     assert "**3 trial(s) failed**" in (tmp_path / "s" / "sweep.md").read_text()
+
+
+WHERE = """
+    import json, os, ray
+    from pathlib import Path
+
+    ctx = ray.get_runtime_context()
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    where = {"gcs": ctx.gcs_address, "cpus": ray.cluster_resources().get("CPU"), "cwd": os.getcwd()}
+    (Path(args.out) / "where.json").write_text(json.dumps(where))
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.fixture
+def ray_head():
+    """A one-CPU Ray head of its own (``ray start --head --block`` with the venv's python, every port free,
+    its own temp folder), in its own process group; stopped by that group's id afterwards (SIGTERM, then
+    SIGKILL), never by ``ray stop``, which would end every Ray instance on the machine."""
+    temp = tempfile.mkdtemp(prefix="ray_head_", dir="/tmp")
+    ports = {
+        f"--{k}": _free_port()
+        for k in (
+            "port",
+            "ray-client-server-port",
+            "dashboard-agent-listen-port",
+            "dashboard-agent-grpc-port",
+            "metrics-export-port",
+            "runtime-env-agent-port",
+        )
+    }
+    cmd = [sys.executable, "-m", "ray.scripts.scripts", "start", "--head", "--block", "--num-cpus=1"]
+    cmd += [
+        "--include-dashboard=false",
+        "--disable-usage-stats",
+        f"--temp-dir={temp}",
+        "--object-store-memory=100000000",
+    ]
+    cmd += [f"{k}={v}" for k, v in ports.items()]
+    head = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        address_file = Path(temp) / "ray_current_cluster"
+        deadline = time.monotonic() + 60
+        while not address_file.is_file() and head.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        if not address_file.is_file():
+            head.kill()
+            raise RuntimeError(f"ray start --head did not come up: {head.communicate()[0][-2000:]}")
+        yield {"address": address_file.read_text().strip(), "temp": temp, "process": head}
+    finally:
+        if _group_alive(head.pid):
+            os.killpg(head.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        while (head.poll() is None or _group_alive(head.pid)) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        if _group_alive(head.pid):
+            os.killpg(head.pid, signal.SIGKILL)
+        head.wait()
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_sweep_with_address_runs_its_trials_on_that_cluster(ray_head, tmp_path):
+    """``--address`` of a running head: the trials run on it (its GCS, its one CPU where the sweep's own
+    instance would have two, the recipe folder shipped into the head's temp folder), the sweep starts no
+    instance of its own, and it leaves the cluster running when it disconnects."""
+    import ray
+
+    (tmp_path / "recipe").mkdir()
+    source = TOY.replace("{PRESET}", "apply_preset(args, QUICK)").replace(
+        "    if args.alpha < 0:", WHERE + "    if args.alpha < 0:"
+    )
+    recipe = tmp_path / "recipe" / "toy_where.py"
+    recipe.write_text(source)
+    out = tmp_path / "out"
+    argv = [str(recipe), "--param", "alpha=0.1,0.3", "--out", str(out), "--num-cpus", "2", "--reps", "100"]
+    result = sw.main([*argv, "--address", ray_head["address"]])  # the CLI of recipes/sweep.py
+    assert result["failed"] == [] and len(result["trials"]) == 2
+    for row in result["trials"]:
+        alpha = row["alpha"]
+        want = np.mean([-((alpha - 0.1) ** 2) - r / 100 for r in range(5)])
+        assert row["final_mean"] == pytest.approx(want)
+        where = json.loads((out / "trials" / row["trial"] / "where.json").read_text())
+        assert where["gcs"] == ray_head["address"] and where["cpus"] == 1.0
+        assert Path(where["cwd"]).resolve().is_relative_to(Path(ray_head["temp"]).resolve())
+        assert (Path(where["cwd"]) / recipe.name).read_text() == source
+    assert not ray.is_initialized()  # the driver disconnected ...
+    assert ray_head["process"].poll() is None  # ... and the cluster it joined is still up
