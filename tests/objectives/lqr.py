@@ -24,9 +24,10 @@ def reward(x, u):
     return -(((x @ Q) * x).sum(-1) + ((u @ R) * u).sum(-1))
 
 
-def rollout(actor, n_runs, T, x0_std=1.0):
-    """[n_runs, T] trajectories x' = A x + B u, u ~ pi(.|x), x0 ~ N(0, x0_std^2 I); done at T."""
-    x = x0_std * torch.randn(n_runs, 2, dtype=torch.float64)
+def rollout(actor, n_runs, T, x0_std=1.0, x0=None):
+    """[n_runs, T] trajectories x' = A x + B u, u ~ pi(.|x), x0 ~ N(0, x0_std^2 I) unless the start states
+    ``x0 [n_runs, 2]`` are given; done at T."""
+    x = x0_std * torch.randn(n_runs, 2, dtype=torch.float64) if x0 is None else x0
     steps = []
     for t in range(T):
         td = TensorDict({"observation": x}, [n_runs])

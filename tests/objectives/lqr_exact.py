@@ -1,6 +1,8 @@
-"""Exact discounted quantities of the linear-Gaussian LQR of ``lqr.py`` (u ~ N(K x, sigma^2), fixed sigma):
+"""Exact quantities of the linear-Gaussian LQR of ``lqr.py`` (u ~ N(K x, sigma^2), fixed sigma): discounted
 value and Q functions from Lyapunov equations (scipy), the stationary state law, the compatible weights,
-the policy gradient, and a z-test helper. The tests of the chapter-2 family compare the losses with these."""
+the policy gradient, the T-step episodic gradient and Fisher matrix; the tests of the chapter-2 family
+compare the losses with these. Also their shared set-ups (an actor at a gain with its stationary rollout,
+random transitions acted on by an actor) and the z- and t-test helpers."""
 
 import math
 
@@ -84,27 +86,57 @@ def stationary_rollout(actor, n, T, K, sigma2, generator=None):
     """``lqr.rollout`` from the stationary law of K (every transition has the stationary state law);
     no episode ends (done only at the batch's last step, not terminated)."""
     L = torch.linalg.cholesky(stationary_cov(K, sigma2))
-    x = torch.randn(n, 2, dtype=torch.float64, generator=generator) @ L.T
-    steps = []
-    for t in range(T):
-        td = TensorDict({"observation": x}, [n])
+    return lqr.rollout(actor, n, T, x0=torch.randn(n, 2, dtype=torch.float64, generator=generator) @ L.T)
+
+
+def stationary_batch(n, T, K, sigma2):
+    """(actor, data): n runs of ``lqr.actor`` at gain K (``[2]``) and their ``stationary_rollout`` of T steps."""
+    actor = lqr.actor(n, sigma2, K=torch.as_tensor(K, dtype=torch.float64).reshape(1, 2))
+    return actor, stationary_rollout(actor, n, T, K, sigma2)
+
+
+def episodic_gradient(T, gamma, sigma2, K=lqr.K0):
+    """dJ/dK ``[2]`` of J = sum_{t<T} gamma^t E[r_t] from x0 ~ N(0, I): ``lqr.expected_return``'s exact
+    covariance recursion, differentiated by autograd."""
+    K = K.clone().requires_grad_()
+    (g,) = torch.autograd.grad(lqr.expected_return([K] * T, gamma, sigma2, torch.eye(2, dtype=torch.float64)), K)
+    return g.reshape(2)
+
+
+def episodic_fisher(T, sigma2, K=lqr.K0):
+    """F = sum_{t<T} E[score score^T] = sum_t E[x_t x_t^T] / sigma^2 from x0 ~ N(0, I) (the trajectory's
+    Fisher matrix of the gain), by the state covariance recursion."""
+    S, F = torch.eye(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64)
+    Acl = lqr.A + lqr.B @ K
+    for _ in range(T):
+        F += S / sigma2
+        S = Acl @ S @ Acl.T + sigma2 * lqr.B @ lqr.B.T
+    return F
+
+
+def random_batch(n, T, seed, actor=None):
+    """``[n, T]`` random 2-D transitions (episode starts, ends and terminations at random, random rewards);
+    with ``actor``, its actions on them (drawn without a graph)."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, T + 1, 2, generator=g, dtype=torch.float64)
+    done = torch.rand(n, T, 1, generator=g) < 0.2
+    td = TensorDict(
+        {
+            "observation": obs[:, :-1],
+            "is_init": torch.rand(n, T, 1, generator=g) < 0.1,
+            "next": {
+                "observation": obs[:, 1:],
+                "reward": torch.randn(n, T, 1, generator=g, dtype=torch.float64),
+                "done": done,
+                "terminated": done & (torch.rand(n, T, 1, generator=g) < 0.5),
+            },
+        },
+        [n, T],
+    )
+    if actor is not None:
         with torch.no_grad():
             actor(td)
-        u = td["action"]
-        x_next = x @ lqr.A.T + u @ lqr.B.T
-        done = torch.full((n, 1), t == T - 1)
-        td["next"] = TensorDict(
-            {
-                "observation": x_next,
-                "reward": lqr.reward(x, u).unsqueeze(-1),
-                "done": done,
-                "terminated": torch.zeros_like(done),
-            },
-            [n],
-        )
-        steps.append(td)
-        x = x_next
-    return torch.stack(steps, 1)
+    return td
 
 
 def z_scores(samples: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
@@ -112,3 +144,10 @@ def z_scores(samples: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
     correct estimator with probability ~7e-6 per component (normal tail; n in the thousands)."""
     n = samples.shape[0]
     return (samples.mean(0) - truth) / (samples.std(0) / math.sqrt(n))
+
+
+def group_t(estimates: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
+    """t statistics of G group estimates [G, d] (batch means: each group pools many runs, so its ratio
+    estimator's O(1/n) bias is far below the spread between groups); |t| < 4.5 with G = 20 (19 dof) fails
+    a consistent estimator with probability ~2e-4 per component."""
+    return (estimates.mean(0) - truth) / (estimates.std(0) / math.sqrt(estimates.shape[0]))

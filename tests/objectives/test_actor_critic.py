@@ -8,18 +8,16 @@ from auv_torchrl.objectives.actor_critic import ActorCriticLoss, TracedActorCrit
 from auv_torchrl.objectives.td_lambda import TDLambdaLoss
 from tests.objectives import lqr
 from tests.objectives import lqr_exact as ex
-from tests.objectives.test_td_lambda import random_transitions
 
 SIGMA2, GAMMA = 0.25, 0.9
 
 
 def actor_updates(K, lmbda, n=4000, T=20):
     """Per-run, per-transition actor updates [n, 2] with the critic at the exact V of K, stationary starts."""
-    actor = lqr.actor(n, SIGMA2, K=torch.as_tensor(K, dtype=torch.float64).reshape(1, 2))
+    actor, td = ex.stationary_batch(n, T, K, SIGMA2)
     loss = TracedActorCriticLoss(actor, QuadraticFeatures(2), lmbda=lmbda, gamma=GAMMA)
     with torch.no_grad():
         loss.td.critic.weight.copy_(ex.v_features(K, SIGMA2, GAMMA).expand(n, 4))
-    td = ex.stationary_rollout(actor, n, T, K, SIGMA2)
     (g,) = torch.autograd.grad(loss(td)["loss_actor"], [actor.policy.mean.K])
     return -g.reshape(n, 2) / T
 
@@ -47,9 +45,7 @@ def test_the_actors_fixed_point_is_the_discounted_lqr_optimum():
 def test_critic_is_td0_and_online_steps_add_up_to_the_batch_form():
     n, T = 3, 15
     actor = lqr.actor(n)
-    td = random_transitions(n, T, seed=3)
-    with torch.no_grad():
-        actor(td)
+    td = ex.random_batch(n, T, seed=3, actor=actor)
     loss = ActorCriticLoss(actor, QuadraticFeatures(2), gamma=0.9, lmbda=0.6)
     with torch.no_grad():
         loss.td.critic.weight.copy_(torch.randn(n, 4, dtype=torch.float64))
@@ -71,9 +67,7 @@ def test_critic_is_td0_and_online_steps_add_up_to_the_batch_form():
 def test_input_unchanged_gradients_reach_their_own_parameters_and_bad_input_raises():
     n, T = 2, 8
     actor = lqr.actor(n)
-    td = random_transitions(n, T, seed=4)
-    with torch.no_grad():
-        actor(td)
+    td = ex.random_batch(n, T, seed=4, actor=actor)
     before = td.clone()
     loss = ActorCriticLoss(actor, QuadraticFeatures(2), gamma=0.9)
     out = loss(td)

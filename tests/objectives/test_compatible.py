@@ -7,19 +7,18 @@ from auv_torchrl.modules import QuadraticFeatures
 from auv_torchrl.objectives.compatible import CompatibleLoss
 from tests.objectives import lqr
 from tests.objectives import lqr_exact as ex
-from tests.objectives.test_td_lambda import random_transitions
 
 SIGMA2, GAMMA = 0.25, 0.9
 
 
 def setup(n, T, lmbda, scale=1.0):
     K = lqr.K0.reshape(2)
-    actor = lqr.actor(n, SIGMA2)
+    actor, td = ex.stationary_batch(n, T, K, SIGMA2)
     loss = CompatibleLoss(actor, QuadraticFeatures(2), gamma=GAMMA, lmbda=lmbda)
     with torch.no_grad():
         loss.v.copy_(scale * ex.v_features(K, SIGMA2, GAMMA).expand(n, 4))
         loss.w.copy_(scale * ex.compatible_w(K, SIGMA2, GAMMA).expand(n, 2))
-    return actor, loss, ex.stationary_rollout(actor, n, T, K, SIGMA2)
+    return actor, loss, td
 
 
 def critic_updates(loss, td):
@@ -56,9 +55,7 @@ def test_expected_actor_update_at_the_compatible_weights_is_the_policy_gradient(
 def test_online_steps_add_up_to_the_batch_form():
     n, T = 3, 15
     actor = lqr.actor(n)
-    td = random_transitions(n, T, seed=5)
-    with torch.no_grad():
-        actor(td)
+    td = ex.random_batch(n, T, seed=5, actor=actor)
     loss = CompatibleLoss(actor, QuadraticFeatures(2), gamma=0.9, lmbda=0.5)
     with torch.no_grad():
         loss.v.normal_()
@@ -78,9 +75,7 @@ def test_online_steps_add_up_to_the_batch_form():
 def test_input_unchanged_gradients_reach_their_own_parameters_and_bad_input_raises():
     n, T = 2, 8
     actor = lqr.actor(n)
-    td = random_transitions(n, T, seed=6)
-    with torch.no_grad():
-        actor(td)
+    td = ex.random_batch(n, T, seed=6, actor=actor)
     loss = CompatibleLoss(actor, QuadraticFeatures(2))
     with torch.no_grad():
         loss.w.fill_(0.3)

@@ -7,8 +7,10 @@ import torch
 from auv_torchrl.objectives.enac import ENACLoss
 from auv_torchrl.objectives.natural_gradient import sample_scores
 from tests.objectives import lqr
+from tests.objectives import lqr_exact as ex
 from tests.objectives.test_gpomdp import make_actor, random_transitions
-from tests.objectives.test_natural_gradient import SIGMA2, exact, group_t
+
+SIGMA2 = 0.25
 
 
 def episodes(actor, n, E, T):
@@ -23,10 +25,10 @@ def test_enac_w_is_the_natural_gradient_of_the_discounted_return():
     loss = ENACLoss(actor, gamma=gamma)
     out = loss(episodes(actor, n, E, T))
     assert (out["episodes"] == E).all()
-    g_true, F_true = exact(T, gamma)
+    g_true, F_true = ex.episodic_gradient(T, gamma, SIGMA2), ex.episodic_fisher(T, SIGMA2)
     XtX, XtR = loss.XtX.reshape(G, -1, 3, 3).sum(1), loss.XtR.reshape(G, -1, 3).sum(1)
     w = torch.linalg.solve(XtX, XtR)[:, :2]
-    t = group_t(w, torch.linalg.solve(F_true, g_true))
+    t = ex.group_t(w, torch.linalg.solve(F_true, g_true))
     assert t.abs().max() < 4.5, t
 
 

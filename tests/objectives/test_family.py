@@ -12,7 +12,7 @@ from auv_torchrl.objectives.natural_gradient import NaturalGradientLoss
 from auv_torchrl.objectives.reinforce import REINFORCELoss
 from auv_torchrl.objectives.td_lambda import TDLambdaLoss
 from auv_torchrl.objectives.vaps import VAPSLoss
-from tests.objectives.test_td_lambda import random_transitions
+from tests.objectives import lqr_exact as ex
 
 LOSSES = {
     "td_lambda": lambda a, R: TDLambdaLoss(QuadraticFeatures(2), R, 0.7, 0.9, dtype=torch.float64),
@@ -35,8 +35,9 @@ def make(name, n):
     return loss, actor, list(dict.fromkeys([*actor.parameters(), *loss.parameters()]))
 
 
-def data(n, T, seed):
-    td = random_transitions(n, T, seed)
+def data(n, T, seed, actor):
+    """Random transitions with the actor's actions and a next action (SARSA's a_{t+1}, for VAPS)."""
+    td = ex.random_batch(n, T, seed, actor)
     td["next", "action"] = torch.randn(n, T, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
     return td
 
@@ -52,9 +53,7 @@ def test_each_run_of_a_batch_updates_as_if_alone(name):
     with torch.no_grad():
         for p in params:
             p.normal_(0.0, 0.5)
-    td = data(n, T, seed=11)
-    with torch.no_grad():
-        actor(td)
+    td = data(n, T, seed=11, actor=actor)
     state = {k: v.clone() for k, v in loss.state_dict().items()}  # before the batch moves any statistic
     grads = torch.autograd.grad(objective(loss(td)), params, allow_unused=True)
     for r in range(n):
@@ -72,9 +71,7 @@ def test_each_run_of_a_batch_updates_as_if_alone(name):
 def test_state_dict_round_trip_resumes_the_online_form_identically(name):
     n, T = 2, 12
     first, actor, _ = make(name, n)
-    td = data(n, T, seed=12)
-    with torch.no_grad():
-        actor(td)
+    td = data(n, T, seed=12, actor=actor)
     for t in range(T // 2):
         first.online_step(td[:, t])
     second, _, _ = make(name, n)
@@ -88,9 +85,7 @@ def test_state_dict_round_trip_resumes_the_online_form_identically(name):
 def test_enac_statistics_resume_identically():
     n = 2
     first, actor, _ = make("enac", n)
-    td = data(n, 60, seed=13)
-    with torch.no_grad():
-        actor(td)
+    td = data(n, 60, seed=13, actor=actor)
     first(td[:, :30])
     second, _, _ = make("enac", n)
     second.load_state_dict(first.state_dict())

@@ -1,8 +1,6 @@
 """NaturalGradientLoss (Algorithm 6) against the exact LQR gradient, Fisher matrix and natural gradient; the
 natural-gradient family's shared checks (ENACLoss included)."""
 
-import math
-
 import pytest
 import torch
 
@@ -15,32 +13,12 @@ from tests.objectives.test_gpomdp import make_actor, random_transitions
 SIGMA2 = 0.25
 
 
-def exact(T, gamma):
-    """(dJ/dK, F) of the T-step LQR from x0 ~ N(0, I): J = sum_t gamma^t E[r_t] by the covariance recursion,
-    F = sum_t E[score score^T] = sum_t E[x_t x_t^T] / sigma^2 (the trajectory's Fisher matrix)."""
-    K = lqr.K0.clone().requires_grad_()
-    (g,) = torch.autograd.grad(lqr.expected_return([K] * T, gamma, SIGMA2, torch.eye(2, dtype=torch.float64)), K)
-    S, F = torch.eye(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64)
-    Acl = lqr.A + lqr.B @ lqr.K0
-    for _ in range(T):
-        F += S / SIGMA2
-        S = Acl @ S @ Acl.T + SIGMA2 * lqr.B @ lqr.B.T
-    return g.reshape(2), F
-
-
-def group_t(estimates: torch.Tensor, truth: torch.Tensor) -> torch.Tensor:
-    """t statistics of G group estimates [G, d] (batch means: each group pools many runs, so its ratio
-    estimator's O(1/n) bias is far below the spread between groups); |t| < 4.5 with G = 20 (19 dof) fails
-    a consistent estimator with probability ~2e-4 per component."""
-    return (estimates.mean(0) - truth) / (estimates.std(0) / math.sqrt(estimates.shape[0]))
-
-
 def test_gradient_and_fisher_estimates_are_unbiased_and_w_solves_them():
     n, T, G = 20000, 8, 20
     actor = lqr.actor(n, SIGMA2)
     td = lqr.rollout(actor, n, T)
     out = NaturalGradientLoss(actor, lmbda=1.0)(td)
-    g_true, F_true = exact(T, 1.0)
+    g_true, F_true = ex.episodic_gradient(T, 1.0, SIGMA2), ex.episodic_fisher(T, SIGMA2)
     assert ex.z_scores(out["gradient"], g_true).abs().max() < 4.5
     assert ex.z_scores(out["fisher"].reshape(n, 4), F_true.reshape(4)).abs().max() < 4.5
     F, g = out["fisher"], out["gradient"]
@@ -48,7 +26,7 @@ def test_gradient_and_fisher_estimates_are_unbiased_and_w_solves_them():
     torch.testing.assert_close(out["w"], torch.linalg.solve(F + rho * torch.eye(2, dtype=torch.float64), g))
     # pooled over groups of 1000 runs, F^-1 grad is consistent for the exact natural gradient
     ng = torch.linalg.solve(F.reshape(G, -1, 2, 2).mean(1), g.reshape(G, -1, 2).mean(1))
-    t = group_t(ng, torch.linalg.solve(F_true, g_true))
+    t = ex.group_t(ng, torch.linalg.solve(F_true, g_true))
     assert t.abs().max() < 4.5, t
 
 

@@ -18,9 +18,7 @@ def test_a_fixed_baseline_leaves_the_gradient_exact():
     td = lqr.rollout(actor, n, T)
     loss = REINFORCELoss(actor, lmbda=1.0, gamma=0.0, baseline=-3.0)
     (g,) = torch.autograd.grad(loss(td)["loss_actor"], [actor.policy.mean.K])
-    K = lqr.K0.clone().requires_grad_()
-    (truth,) = torch.autograd.grad(lqr.expected_return([K] * T, 1.0, sigma2, torch.eye(2, dtype=torch.float64)), K)
-    z = ex.z_scores(-g.reshape(n, 2), truth.reshape(2))
+    z = ex.z_scores(-g.reshape(n, 2), ex.episodic_gradient(T, 1.0, sigma2))
     assert z.abs().max() < 4.5, z
 
 

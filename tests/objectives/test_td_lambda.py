@@ -2,7 +2,6 @@
 
 import pytest
 import torch
-from tensordict import TensorDict
 
 from auv_torchrl.modules import QuadraticFeatures
 from auv_torchrl.objectives.td_lambda import TDLambdaLoss
@@ -38,8 +37,7 @@ def test_the_exact_value_function_is_the_fixed_point(lmbda):
     updates over 4000 independent runs from the stationary law; at 1.2 V^pi it fails."""
     n, T = 4000, 20
     K = lqr.K0.reshape(2)
-    actor = lqr.actor(n, SIGMA2)
-    td = ex.stationary_rollout(actor, n, T, K, SIGMA2)
+    _, td = ex.stationary_batch(n, T, K, SIGMA2)
     loss = TDLambdaLoss(QuadraticFeatures(2), (n,), lmbda=lmbda, gamma=GAMMA, dtype=torch.float64)
     v_true = ex.v_features(K, SIGMA2, GAMMA)
     with torch.no_grad():
@@ -51,28 +49,9 @@ def test_the_exact_value_function_is_the_fixed_point(lmbda):
     assert ex.z_scores(per_run_update(loss, td), torch.zeros(4, dtype=torch.float64)).abs().max() > 10
 
 
-def random_transitions(n, T, seed):
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(n, T + 1, 2, generator=g, dtype=torch.float64)
-    done = torch.rand(n, T, 1, generator=g) < 0.2
-    return TensorDict(
-        {
-            "observation": obs[:, :-1],
-            "is_init": torch.rand(n, T, 1, generator=g) < 0.1,
-            "next": {
-                "observation": obs[:, 1:],
-                "reward": torch.randn(n, T, 1, generator=g, dtype=torch.float64),
-                "done": done,
-                "terminated": done & (torch.rand(n, T, 1, generator=g) < 0.5),
-            },
-        },
-        [n, T],
-    )
-
-
 def test_online_steps_follow_algorithm_1_by_hand_and_add_up_to_the_batch_form():
     n, T, lm, gm = 3, 15, 0.7, 0.9
-    td = random_transitions(n, T, seed=1)
+    td = ex.random_batch(n, T, seed=1)
     loss = TDLambdaLoss(QuadraticFeatures(2), (n,), lmbda=lm, gamma=gm, dtype=torch.float64)
     with torch.no_grad():
         loss.critic.weight.copy_(torch.randn(n, 4, dtype=torch.float64))
@@ -109,7 +88,7 @@ def test_online_steps_follow_algorithm_1_by_hand_and_add_up_to_the_batch_form():
 
 def test_input_unchanged_gradient_reaches_the_critic_and_bad_input_raises():
     n, T = 2, 6
-    td = random_transitions(n, T, seed=2)
+    td = ex.random_batch(n, T, seed=2)
     before = td.clone()
     loss = TDLambdaLoss(QuadraticFeatures(2), (n,), lmbda=0.5, gamma=0.9, dtype=torch.float64)
     out = loss(td)

@@ -10,7 +10,6 @@ from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.objectives.vaps import VAPSLoss
 from tests.objectives import lqr
 from tests.objectives import lqr_exact as ex
-from tests.objectives.test_td_lambda import random_transitions
 
 
 def with_next_actions(actor, td):
@@ -35,9 +34,7 @@ def test_beta_one_is_gpomdp_on_gamma_r_minus_b_and_unbiased():
     shifted["next", "reward"] = gamma * td["next", "reward"] - b
     (g_gpomdp,) = torch.autograd.grad(GPOMDPLoss(actor, 1.0)(shifted)["loss_actor"], [actor.policy.mean.K])
     torch.testing.assert_close(g, g_gpomdp)
-    K = lqr.K0.clone().requires_grad_()
-    (truth,) = torch.autograd.grad(lqr.expected_return([K] * T, 1.0, sigma2, torch.eye(2, dtype=torch.float64)), K)
-    z = ex.z_scores(-g.reshape(n, 2), gamma * truth.reshape(2))
+    z = ex.z_scores(-g.reshape(n, 2), gamma * ex.episodic_gradient(T, 1.0, sigma2))
     assert z.abs().max() < 4.5, z
 
 
@@ -66,7 +63,7 @@ def test_the_value_end_stops_at_the_least_squares_bellman_residual():
 def test_online_steps_follow_eq_2_47_by_hand_and_add_up_to_the_batch_form():
     n, T, beta, b, gm, lm = 3, 12, 0.4, 0.5, 0.9, 0.7
     actor = lqr.actor(n)
-    td = with_next_actions(actor, random_transitions(n, T, seed=7))
+    td = with_next_actions(actor, ex.random_batch(n, T, seed=7))
     loss = VAPSLoss(actor, QuadraticFeatures(3), beta=beta, baseline=b, gamma=gm, lmbda=lm)
     with torch.no_grad():
         loss.w.normal_()
@@ -95,9 +92,7 @@ def test_online_steps_follow_eq_2_47_by_hand_and_add_up_to_the_batch_form():
 def test_input_unchanged_gradients_reach_their_own_parameters_and_bad_input_raises():
     n, T = 2, 8
     actor = lqr.actor(n)
-    td = random_transitions(n, T, seed=8)
-    with torch.no_grad():
-        actor(td)
+    td = ex.random_batch(n, T, seed=8, actor=actor)
     loss = VAPSLoss(actor, QuadraticFeatures(3))
     with torch.no_grad():
         loss.w.fill_(0.1)
