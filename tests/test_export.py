@@ -188,10 +188,11 @@ def _run_files(policy, stem, run=None):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("grid_sizes", [(5, 7), (4, 3, 6), (9,)])
+@pytest.mark.parametrize("grid_sizes", [(5, 7), (4, 2, 6), (9,)])
 def test_exported_mesh_matches_scipy_on_nodes_bounds_and_outside(grid_sizes, dtype, tmp_path):
-    """A non-uniform mesh of 1-3 axes, two outputs, one run of three: TorchScript, onnxruntime, the eager
-    module and ``MeshLookup`` all give scipy's multilinear interpolation of the clamped point."""
+    """A non-uniform mesh of 1-3 axes (one of two nodes), two outputs, one run of three: TorchScript,
+    onnxruntime, the eager module and ``MeshLookup`` all give scipy's multilinear interpolation of the
+    clamped point."""
     g = torch.Generator().manual_seed(3)
     grid = [
         torch.cat([torch.zeros(1), torch.rand(k - 1, generator=g) + 0.1]).cumsum(0).to(dtype) - 1.0 for k in grid_sizes
@@ -241,6 +242,8 @@ def test_cable_mesh_pair_export_matches_eager_on_its_nodes_and_beyond(tmp_path):
     want = _eager_batched(policy, obs)[1]
     torch.testing.assert_close(ts(obs), want, atol=1e-6, rtol=1e-6)
     np.testing.assert_allclose(onnx(obs), want.numpy(), atol=1e-6, rtol=1e-6)
+    nan = torch.full((1, 4), float("nan"))  # no eager check on the robot: NaN in, NaN out (module docstring)
+    assert torch.isnan(ts(nan)).all() and np.isnan(onnx(nan)).all()
 
 
 def test_lean_takes_meshes_and_leaves_other_policies_as_they_are(tmp_path):
