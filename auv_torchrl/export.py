@@ -152,7 +152,7 @@ class MeshLookup(nn.Module):
         k = max(g.numel() for axes in nodes for g in axes) - 1  # interior nodes + the offset slot
         thresholds = torch.full((len(meshes), n, k), math.inf, dtype=dtype)
         weights = torch.zeros(len(meshes), n, k, dtype=torch.long)
-        rows = torch.zeros(len(meshes), cells, 2 * n + 2**n * out, dtype=dtype)
+        rows = torch.zeros(len(meshes), cells, 2 * n + 2**n * out, dtype=dtype)  # a smaller mesh's pad: never read
         for r, (m, axes) in enumerate(zip(meshes, nodes)):
             shape = [g.numel() - 1 for g in axes]
             strides = torch.tensor([*shape[1:], 1]).flip(0).cumprod(0).flip(0)  # row-major cells
@@ -165,7 +165,6 @@ class MeshLookup(nn.Module):
             corner_nodes = ((first.unsqueeze(-2) + m._corners) * m._strides).sum(-1)  # [cells, 2^N]
             corner_values = m.values.detach().reshape(-1, out)[corner_nodes].flatten(1)
             rows[r, : first.shape[0]] = torch.cat([low_node, width, corner_values], -1)
-        rows[..., n : 2 * n] += rows[..., n : 2 * n] == 0  # padding rows (never looked up) keep widths 1
         self.register_buffer("columns", torch.as_tensor(columns, dtype=torch.long).reshape(len(meshes), n))
         self.register_buffer("low", torch.stack([torch.stack([g[0] for g in axes]) for axes in nodes]))
         self.register_buffer("high", torch.stack([torch.stack([g[-1] for g in axes]) for axes in nodes]))
