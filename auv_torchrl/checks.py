@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cmath
 import math
 import numbers
 
@@ -11,14 +12,25 @@ import torch
 def check_finite(**tensors: torch.Tensor) -> None:
     """``ValueError`` naming the first of ``tensors`` that holds a NaN or an infinity.
 
-    One host sync for all of them, in eager mode only: under ``torch.compile`` reading the values
-    back would split the graph, so a compiled caller (a runner's step, an env's step) relies on its
-    inputs being finite by construction and on the eager checks of its tests."""
-    if torch.compiler.is_compiling() or not tensors:
+    One reduction per tensor and one host sync for all of them: the sum of every floating-point
+    entry is finite only if every entry is (a NaN or an infinity propagates through the sum), so the
+    per-tensor ``isfinite`` pass, which names the culprit, runs only when the sum is not finite (a
+    bad entry, or finite values whose sum overflows, which pass). Integer and bool tensors are
+    finite by type. Eager mode only: under ``torch.compile`` reading the values back would split
+    the graph, so a compiled caller (a runner's step, an env's step) relies on its inputs being
+    finite by construction and on the eager checks of its tests."""
+    if torch.compiler.is_compiling():
         return
-    if not torch.stack([torch.isfinite(x).all() for x in tensors.values()]).all():
-        name = next(name for name, x in tensors.items() if not torch.isfinite(x).all())
-        raise ValueError(f"{name}: contains NaN or inf")
+    total = None
+    for x in tensors.values():
+        if x.dtype.is_floating_point or x.dtype.is_complex:
+            s = x.detach().sum()
+            total = s if total is None else total + s
+    if total is None or cmath.isfinite(total.item()):
+        return
+    for name, x in tensors.items():
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name}: contains NaN or inf")
 
 
 def check_rate(name: str, value: float) -> float:
