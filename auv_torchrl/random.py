@@ -57,42 +57,51 @@ class BatchedStreams:
             self._gens.append(g)
         self._buf = torch.empty(self.n, self.block, dtype=torch.float64)
         self._pos = torch.full((self.n,), self.block, dtype=torch.long)
+        self._offsets = torch.arange(self.block)
 
     def _refill(self, rows: torch.Tensor) -> None:
-        # keep the unread tail of each row, append a fresh block from the row's own generator
-        for i in rows.tolist():
-            tail = self._buf[i, self._pos[i] :].clone()
-            fresh = torch.rand(self.block - tail.numel(), generator=self._gens[i], dtype=torch.float64)
-            self._buf[i] = torch.cat([tail, fresh])
+        # keep the unread tail of each row at its front, fill the rest from the row's own generator
+        for i, p in zip(rows.tolist(), self._pos.index_select(0, rows).tolist()):
+            row = self._buf[i]
+            row[: self.block - p] = row[p:].clone()
+            torch.rand(p, generator=self._gens[i], dtype=torch.float64, out=row[self.block - p :])
             self._pos[i] = 0
 
     def uniform(self, *event_shape: int, mask: torch.Tensor | None = None) -> torch.Tensor:
         """U(0, 1) draws of shape ``[*batch_shape, *event_shape]``.
 
         With a boolean ``mask`` of shape ``batch_shape`` only the masked elements draw (and advance
-        their streams); the others get zeros.
+        their streams); the others get zeros. The drawing rows are read and advanced with a handful of
+        indexing ops (no per-element work), and the refill check is one host sync.
         """
         k = math.prod(event_shape)
         if k > self.block:
             raise ValueError(f"uniform: event of {k} draws exceeds the block size {self.block}")
-        rows = torch.arange(self.n) if mask is None else mask.reshape(-1).nonzero().squeeze(-1).cpu()
-        out = torch.zeros(self.n, k, dtype=torch.float64)
-        if rows.numel():
-            short = rows[self._pos[rows] + k > self.block]
-            if short.numel():
-                self._refill(short)
-            idx = self._pos[rows, None] + torch.arange(k)
-            # strictly inside (0, 1) so that inverse CDFs stay finite
-            out[rows] = self._buf[rows[:, None], idx].clamp_(1e-12, 1 - 1e-12)
-            self._pos[rows] += k
+        rows = None if mask is None else mask.reshape(-1).nonzero().squeeze(-1).cpu()
+        # index_select / take / index_copy_: the same reads and writes as advanced indexing, a fraction of its cost
+        pos = self._pos if rows is None else self._pos.index_select(0, rows)
+        if pos.numel() and int(pos.max()) > self.block - k:
+            short = pos > self.block - k
+            self._refill(short.nonzero().squeeze(-1) if rows is None else rows[short])
+            pos = self._pos if rows is None else self._pos.index_select(0, rows)
+        # strictly inside (0, 1) so that inverse CDFs stay finite
+        if rows is None:
+            out = self._buf.gather(1, pos[:, None] + self._offsets[:k]).clamp_(1e-12, 1 - 1e-12)
+            self._pos += k
+        else:
+            flat = (rows * self.block + pos)[:, None] + self._offsets[:k]
+            out = torch.zeros(self.n, k, dtype=torch.float64)
+            out.index_copy_(0, rows, self._buf.view(-1).take(flat).clamp_(1e-12, 1 - 1e-12))
+            self._pos.index_copy_(0, rows, pos + k)
         return out.reshape(*self.batch_shape, *event_shape).to(self.device, self.dtype)
 
     def normal(self, *event_shape: int, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """Standard normal draws (inverse CDF of ``uniform``)."""
+        """Standard normal draws (inverse CDF of ``uniform``); with a ``mask``, zeros for the other elements."""
         u = self.uniform(*event_shape, mask=mask).double()
         z = torch.special.ndtri(u)
         if mask is not None:
-            z = z * mask.reshape(*self.batch_shape, *([1] * len(event_shape)))
+            # where, not a product: an undrawn element's u = 0 maps to -inf, and -inf * 0 is NaN
+            z = torch.where(mask.reshape(*self.batch_shape, *([1] * len(event_shape))).to(z.device), z, 0.0)
         return z.to(self.dtype)
 
     def state_dict(self) -> dict:

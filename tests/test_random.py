@@ -34,3 +34,20 @@ def test_normal_moments_and_state_roundtrip():
     s.load_state_dict(state)
     assert torch.equal(a, s.uniform(5))
     assert run_seed(7, 0) != run_seed(7, 1)
+
+
+def test_masked_normal_gives_zeros_to_undrawn_elements_and_the_unmasked_numbers_to_drawn_ones():
+    # the drawn elements get the inverse CDF of their own uniforms; the others exactly 0 (not NaN)
+    s, twin = BatchedStreams((6,), seed=4, block=8), BatchedStreams((6,), seed=4, block=8)
+    mask = torch.tensor([True, False, False, True, True, False])
+    for _ in range(5):  # crosses refills
+        z = s.normal(3, mask=mask)
+        u = twin.uniform(3, mask=mask)
+        assert torch.equal(z[~mask], torch.zeros(3, 3))
+        assert torch.equal(z[mask], torch.special.ndtri(u[mask].double()).float())
+
+
+def test_unmasked_draws_equal_masked_draws_of_all_elements():
+    a, b = BatchedStreams((2, 3), seed=8, block=10), BatchedStreams((2, 3), seed=8, block=10)
+    for k in (4, 0, 3, 4, 1, 4):
+        assert torch.equal(a.uniform(k), b.uniform(k, mask=torch.ones(2, 3, dtype=torch.bool)))
