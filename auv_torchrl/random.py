@@ -77,23 +77,40 @@ class BatchedStreams:
         k = math.prod(event_shape)
         if k > self.block:
             raise ValueError(f"uniform: event of {k} draws exceeds the block size {self.block}")
-        rows = None if mask is None else mask.reshape(-1).nonzero().squeeze(-1).cpu()
-        # index_select / take / index_copy_: the same reads and writes as advanced indexing, a fraction of its cost
-        pos = self._pos if rows is None else self._pos.index_select(0, rows)
-        if pos.numel() and int(pos.max()) > self.block - k:
-            short = pos > self.block - k
-            self._refill(short.nonzero().squeeze(-1) if rows is None else rows[short])
-            pos = self._pos if rows is None else self._pos.index_select(0, rows)
-        # strictly inside (0, 1) so that inverse CDFs stay finite
-        if rows is None:
+        if mask is None:
+            pos = self._pos
+            if self.n and int(pos.max()) > self.block - k:
+                self._refill((pos > self.block - k).nonzero().squeeze(-1))
+            # strictly inside (0, 1) so that inverse CDFs stay finite
             out = self._buf.gather(1, pos[:, None] + self._offsets[:k]).clamp_(1e-12, 1 - 1e-12)
             self._pos += k
         else:
-            flat = (rows * self.block + pos)[:, None] + self._offsets[:k]
-            out = torch.zeros(self.n, k, dtype=torch.float64)
-            out.index_copy_(0, rows, self._buf.view(-1).take(flat).clamp_(1e-12, 1 - 1e-12))
-            self._pos.index_copy_(0, rows, pos + k)
+            rows = mask.reshape(-1).nonzero().squeeze(-1).cpu()
+            out = torch.zeros(self.n, k, dtype=torch.float64).index_copy_(0, rows, self._draw_at(rows, k))
         return out.reshape(*self.batch_shape, *event_shape).to(self.device, self.dtype)
+
+    def uniform_at(self, rows: torch.Tensor, *event_shape: int) -> torch.Tensor:
+        """The draws ``uniform(*event_shape, mask=m)`` gives the elements of ``m``, for the distinct flat
+        (row-major) element indices ``rows`` ``[m]``: shape ``[m, *event_shape]``, the same numbers and the
+        same stream advance as the masked draw, without the zeros of the other elements."""
+        k = math.prod(event_shape)
+        if k > self.block:
+            raise ValueError(f"uniform_at: event of {k} draws exceeds the block size {self.block}")
+        rows = rows.reshape(-1).cpu()
+        return self._draw_at(rows, k).reshape(rows.numel(), *event_shape).to(self.device, self.dtype)
+
+    def _draw_at(self, rows: torch.Tensor, k: int) -> torch.Tensor:
+        """``[len(rows), k]`` float64 draws of the elements ``rows``, advancing their streams by ``k``:
+        index_select / take / index_copy_ (the reads and writes of advanced indexing at a fraction of its
+        cost) and one host sync (the refill check)."""
+        pos = self._pos.index_select(0, rows)
+        if rows.numel() and int(pos.max()) > self.block - k:
+            self._refill(rows[pos > self.block - k])
+            pos = self._pos.index_select(0, rows)
+        flat = (rows * self.block + pos)[:, None] + self._offsets[:k]
+        self._pos.index_copy_(0, rows, pos + k)
+        # strictly inside (0, 1) so that inverse CDFs stay finite
+        return self._buf.view(-1).take(flat).clamp_(1e-12, 1 - 1e-12)
 
     def normal(self, *event_shape: int, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Standard normal draws (inverse CDF of ``uniform``); with a ``mask``, zeros for the other elements."""

@@ -24,6 +24,8 @@ from ._checks import check_shape
 
 # Starts take a few uniforms per episode; a small block keeps the per-element buffers light at N = 4096.
 _STREAM_BLOCK = 128
+# what start_states writes and a restart replaces
+_RESTART_KEYS = ("state", "step_count", "observation")
 
 
 def done_specs(batch_size, device) -> Composite:
@@ -203,7 +205,38 @@ class EpisodicEnv(EnvBase):
         return out.update(not_done(self.batch_size, self.device))
 
     def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return auto_reset(self, tensordict)
+        """TorchRL's auto-reset (``rollout``, ``step_and_maybe_reset``) with ``EnvBase.maybe_reset``'s result
+        (tested): the done elements restart from ``start_states`` of the next uniforms of their own streams
+        (the draws ``_reset`` would make for them), written by index, with their done flags cleared; the
+        other elements and the entries that are not the env's keep theirs. Without the state entries
+        (a hand-made TensorDict) ``auto_reset``'s generic path runs."""
+        done = tensordict.get("done", None)
+        if done is None or any(tensordict.get(key, None) is None for key in _RESTART_KEYS):
+            return auto_reset(self, tensordict)
+        rows = done.reshape(-1).nonzero().squeeze(-1)
+        if not rows.numel():
+            return tensordict
+        fresh = self.start_states(self._streams.uniform_at(rows, self.start_uniforms).to(self.device))
+        n = done.numel()
+        for key in _RESTART_KEYS:
+            value = fresh.get(key)
+            new = tensordict.get(key).clone()
+            new.view(n, *value.shape[1:]).index_copy_(0, rows, value)
+            tensordict.set(key, new)
+        keep = ~done  # a restarted element is not done; the others keep their flags
+        for key in ("done", "terminated", "truncated"):
+            flag = tensordict.get(key, None)
+            if flag is not None:
+                tensordict.set(key, flag & keep)
+        return tensordict
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        """TorchRL's post-processing of ``_step``'s output (reshaping the reward, filling in missing done
+        flags) has nothing to do here: ``transition`` returns ``reward`` ``[*B, 1]`` and the three done
+        flags by construction. With ``run_type_checks`` on, TorchRL's own pass (and its spec checks) runs."""
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")

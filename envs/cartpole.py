@@ -98,6 +98,10 @@ class CartPoleEnv(EpisodicEnv):
         A, B = cartpole_matrices(tau_s, nu, g)
         for name, t in (("A", A), ("B", B), ("Q", Qt)):
             self.register_buffer(name, t.to(self.device, dtype))
+        # row j = (A[:, j], Q[j, :]): x_j times it is x_j's share of both A x and Q^T x (one product for both)
+        self.register_buffer("_AQ", torch.cat([self.A.T, self.Q], dim=1).contiguous())
+        inf = math.inf
+        self.register_buffer("_bounds", torch.tensor([p_max, inf, theta_max, inf], dtype=dtype, device=self.device))
         self.R, self.p_max, self.theta_max = float(R), float(p_max), float(theta_max)
         self.action_max = float(action_max)
         b = self.batch_size
@@ -117,13 +121,11 @@ class CartPoleEnv(EpisodicEnv):
         a = action.to(state.dtype).clamp(-self.action_max, self.action_max)
         # column by column on [..., 4] rows, not matmuls (BLAS rounds a matmul differently for different
         # batch sizes, and run r's numbers must not depend on how many runs share the batch) nor [..., 4, 4]
-        # broadcast products (4x the memory traffic): A x = sum_j x_j A[:, j], Q^T x = sum_j x_j Q[j, :]
-        x = [state[..., j : j + 1] for j in range(4)]
-        A, Q = self.A, self.Q
-        next_state = x[0] * A[:, 0] + x[1] * A[:, 1] + x[2] * A[:, 2] + x[3] * A[:, 3] + a * self.B
-        qx = x[0] * Q[0] + x[1] * Q[1] + x[2] * Q[2] + x[3] * Q[3]
-        reward = -(qx * state).sum(-1, keepdim=True) - self.R * a * a
-        terminated = ((next_state[..., 0].abs() > self.p_max) | (next_state[..., 2].abs() > self.theta_max)).unsqueeze(
-            -1
-        )
-        return next_state, reward, terminated
+        # broadcast products (4x the memory traffic), and no fused multiply-adds (their vectorised and
+        # scalar loops may round differently): [A x, Q^T x] = sum_j x_j [A[:, j], Q[j, :]]
+        M = self._AQ
+        y = state[..., 0:1] * M[0] + state[..., 1:2] * M[1] + state[..., 2:3] * M[2] + state[..., 3:4] * M[3]
+        next_state = y[..., :4] + a * self.B
+        reward = -((y[..., 4:] * state).sum(-1, keepdim=True) + self.R * (a * a))
+        out = next_state.abs() > self._bounds  # |p'| > p_max, |theta'| > theta_max (the others never)
+        return next_state, reward, out[..., 0:1] | out[..., 2:3]

@@ -93,7 +93,7 @@ class MountainCarEnv(EpisodicEnv):
         Returns ``(next_state [..., 2], reward [..., 1], terminated [..., 1])``.
         """
         p, v = state.unbind(-1)
-        v = (v + self._thrust[action]).sub_(torch.cos(3 * p), alpha=GRAVITY).clamp_(V_MIN, V_MAX)
+        v = (v + self._thrust.take(action.long())).sub_(torch.cos(3 * p), alpha=GRAVITY).clamp_(V_MIN, V_MAX)
         p = p + v
         at_wall = p <= P_MIN
         p.clamp_(P_MIN, P_MAX)

@@ -51,3 +51,15 @@ def test_unmasked_draws_equal_masked_draws_of_all_elements():
     a, b = BatchedStreams((2, 3), seed=8, block=10), BatchedStreams((2, 3), seed=8, block=10)
     for k in (4, 0, 3, 4, 1, 4):
         assert torch.equal(a.uniform(k), b.uniform(k, mask=torch.ones(2, 3, dtype=torch.bool)))
+
+
+def test_uniform_at_rows_equals_the_masked_draw():
+    a, b = BatchedStreams((2, 4), seed=2, block=6), BatchedStreams((2, 4), seed=2, block=6)
+    g = torch.Generator().manual_seed(1)
+    for k in (3, 1, 4, 0, 3, 3):  # crosses refills
+        mask = torch.rand(2, 4, generator=g) < 0.6
+        rows = mask.reshape(-1).nonzero().squeeze(-1)
+        got = b.uniform_at(rows, k)
+        assert got.shape == (rows.numel(), k)
+        assert torch.equal(got, a.uniform(k, mask=mask).reshape(8, k)[rows])
+    assert torch.equal(a.uniform(2), b.uniform(2))  # both streams advanced alike
