@@ -4,10 +4,13 @@ in the ratios).
 For each batch size N: our ``MountainCarEnv`` and ``CartPoleEnv`` stepped (a) through TorchRL
 (``env.step_and_maybe_reset``: ``step`` + ``step_mdp`` + partial resets) and (b) through the raw
 ``transition(td)`` with a ``torch.where`` restart of the finished elements (what the batched runner
-does); against gymnasium's
+does; with ``--compile`` also both in one ``torch.compile`` graph, what a user compiling the env's step
+gets); against gymnasium's
 ``MountainCar-v0`` (one env, ``.unwrapped``, reset on termination) and gymnasium's vectorised
 ``CartPole-v1`` (``make_vec(..., vectorization_mode="vector_entry_point")``, N envs, autoreset).
-Random actions (and the raw loop's start states) are drawn before the timed loop. The machine is
+Random actions (and the raw loop's start states) are drawn before the timed loop. For cart-pole the
+table also gives TorchRL's per-call floor: a minimal ``EnvBase`` (``FloorEnv``) through the same
+``step_and_maybe_reset``, the ceiling of any env stepped through TorchRL. The machine is
 shared and noisy: each measurement is repeated ``--repeats`` times, ours and theirs interleaved,
 and the best rate is kept. Prints a table and writes ``throughput.json``.
 
@@ -24,6 +27,9 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
 
 from auv_torchrl.envs import CartPoleEnv, MountainCarEnv
 from auv_torchrl.io import write_json
@@ -65,7 +71,7 @@ def _random_actions(env, count: int):
 def torchrl_stepper(env, actions: torch.Tensor):
     """One TorchRL step (``step_and_maybe_reset``: step, step_mdp, partial resets) per call,
     cycling through the pre-drawn ``actions`` ``[pool, *batch, ...]``."""
-    td, k = env.reset(), 0
+    td, k, actions = env.reset(), 0, actions.unbind(0)
 
     def step():
         nonlocal td, k
@@ -82,24 +88,61 @@ def ours_torchrl(cls, n: int):
 
 
 def ours_raw(cls, n: int, compiled: bool = False):
+    """The raw loop: ``transition(td)`` and the restart of the finished elements from pre-drawn starts
+    (what the batched runner does); ``compiled``: both in one ``torch.compile(dynamic=False)`` graph."""
     env = cls(batch_size=(n,), seed=0)
-    transition = torch.compile(env.transition, dynamic=False) if compiled else env.transition
-    actions = _random_actions(env, POOL)
+    actions = _random_actions(env, POOL).unbind(0)
     g = torch.Generator().manual_seed(0)
-    starts = env.start_states(torch.rand(POOL, n, env.start_uniforms, generator=g))
-    td = env.reset().select(*env.state_keys)
-    k = 0
+    starts = env.start_states(torch.rand(POOL, n, env.start_uniforms, generator=g)).select(*env.state_keys)
+    starts = starts.unbind(0)
+
+    def restart_step(td, action, start):
+        out = env.transition(td.set("action", action))
+        done = out.get("done")
+        nxt = td.empty()
+        for key in env.state_keys:  # the runner's restart of the finished elements
+            nxt.set(key, torch.where(done, start.get(key), out.get(key)))
+        return nxt
+
+    step_fn = torch.compile(restart_step, dynamic=False) if compiled else restart_step
+    td, k = env.reset().select(*env.state_keys), 0
 
     def step():
         nonlocal td, k
-        out = transition(td.set("action", actions[k % POOL]))
-        done, start = out["done"], starts[k % POOL]
-        td = td.empty()
-        for key in env.state_keys:  # the runner's restart of the finished elements
-            td.set(key, torch.where(done, start.get(key), out.get(key)))
+        td = step_fn(td, actions[k % POOL], starts[k % POOL])
         k += 1
 
     return step
+
+
+class FloorEnv(EnvBase):
+    """TorchRL's per-call floor: a minimal stateless ``EnvBase`` with cart-pole's keys and specs whose
+    ``_step`` returns preallocated tensors (no dynamics, no validation, never done)."""
+
+    def __init__(self, n: int):
+        super().__init__(batch_size=torch.Size([n]))
+        self.observation_spec = Composite(observation=Unbounded((n, 4)), shape=(n,))
+        self.action_spec = Bounded(-1.0, 1.0, (n, 1))
+        self.reward_spec = Unbounded((n, 1))
+        self._obs, self._reward = torch.zeros(n, 4), torch.zeros(n, 1)
+        self._false = torch.zeros(n, 1, dtype=torch.bool)
+
+    def _flags(self) -> dict:
+        return {"done": self._false, "terminated": self._false, "truncated": self._false}
+
+    def _step(self, tensordict):
+        entries = {"observation": self._obs, "reward": self._reward, **self._flags()}
+        return TensorDict._new_unsafe(entries, batch_size=self.batch_size)
+
+    def _reset(self, tensordict=None, **kwargs):
+        return TensorDict._new_unsafe({"observation": self._obs, **self._flags()}, batch_size=self.batch_size)
+
+    def _set_seed(self, seed):
+        return seed
+
+
+def floor_stepper(n: int):
+    return torchrl_stepper(FloorEnv(n), torch.zeros(POOL, n, 1))
 
 
 def gym_mountain_car():
@@ -155,9 +198,11 @@ def main() -> None:
             }
             if args.compile:
                 makers["compiled"] = lambda cls=cls, n=n: ours_raw(cls, n, compiled=True)
+            if cls is CartPoleEnv:
+                makers["floor"] = lambda n=n: floor_stepper(n)
             sizes = dict.fromkeys(makers, n) | {"baseline": n if cls is CartPoleEnv else 1}
             best = _best(makers, sizes, args.seconds, args.repeats)
-            compiled = best.get("compiled")
+            compiled, floor = best.get("compiled"), best.get("floor")
             rows.append(
                 {
                     "env": name,
@@ -170,21 +215,24 @@ def main() -> None:
                     "ratio_torchrl": best["torchrl"] / best["baseline"],
                     "ratio_raw": best["raw"] / best["baseline"],
                     "ratio_compiled": None if compiled is None else compiled / best["baseline"],
+                    "floor_steps_per_s": floor,
+                    "ratio_floor": None if floor is None else floor / best["baseline"],
                 }
             )
 
     header = (
         f"{'env':<15}{'N':>6}{'torchrl/s':>13}{'raw/s':>13}{'baseline/s':>13}{'ratio tr':>10}{'ratio raw':>11}"
-        f"{'ratio comp':>12}  baseline"
+        f"{'ratio comp':>12}{'ratio floor':>13}  baseline"
     )
     print(header)
     print("-" * len(header))
     for r in rows:
         comp = "-" if r["ratio_compiled"] is None else f"{r['ratio_compiled']:.2f}"
+        floor = "-" if r["ratio_floor"] is None else f"{r['ratio_floor']:.2f}"
         print(
             f"{r['env']:<15}{r['N']:>6}{r['torchrl_steps_per_s']:>13.3g}{r['raw_steps_per_s']:>13.3g}"
             f"{r['baseline_steps_per_s']:>13.3g}{r['ratio_torchrl']:>10.2f}{r['ratio_raw']:>11.2f}{comp:>12}"
-            f"  {r['baseline']}"
+            f"{floor:>13}  {r['baseline']}"
         )
     meta = {
         "torch": torch.__version__,
