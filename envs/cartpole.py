@@ -98,10 +98,15 @@ class CartPoleEnv(EpisodicEnv):
         A, B = cartpole_matrices(tau_s, nu, g)
         for name, t in (("A", A), ("B", B), ("Q", Qt)):
             self.register_buffer(name, t.to(self.device, dtype))
-        # row j = (A[:, j], Q[j, :]): x_j times it is x_j's share of both A x and Q^T x (one product for both)
-        self.register_buffer("_AQ", torch.cat([self.A.T, self.Q], dim=1).contiguous())
-        inf = math.inf
-        self.register_buffer("_bounds", torch.tensor([p_max, inf, theta_max, inf], dtype=dtype, device=self.device))
+        # the non-zero coefficients of A, B and the quadratic form x^T Q x, read once: the step combines
+        # state columns with them (no multiplication by an exact 1, no term for an exact 0)
+        self._next_terms = [[(j, c) for j, c in enumerate(row) if c != 0.0] for row in self.A.tolist()]
+        self._action_terms = self.B.tolist()
+        q = self.Q.tolist()
+        self._quad_terms = [
+            (i, j, q[i][i] if i == j else q[i][j] + q[j][i]) for i in range(4) for j in range(i, 4)
+        ]
+        self._quad_terms = [t for t in self._quad_terms if t[2] != 0.0]
         self.R, self.p_max, self.theta_max = float(R), float(p_max), float(theta_max)
         self.action_max = float(action_max)
         b = self.batch_size
@@ -118,14 +123,25 @@ class CartPoleEnv(EpisodicEnv):
 
         Returns ``(next_state [..., 4], reward [..., 1], terminated [..., 1])``.
         """
-        a = action.to(state.dtype).clamp(-self.action_max, self.action_max)
-        # column by column on [..., 4] rows, not matmuls (BLAS rounds a matmul differently for different
-        # batch sizes, and run r's numbers must not depend on how many runs share the batch) nor [..., 4, 4]
-        # broadcast products (4x the memory traffic), and no fused multiply-adds (their vectorised and
-        # scalar loops may round differently): [A x, Q^T x] = sum_j x_j [A[:, j], Q[j, :]]
-        M = self._AQ
-        y = state[..., 0:1] * M[0] + state[..., 1:2] * M[1] + state[..., 2:3] * M[2] + state[..., 3:4] * M[3]
-        next_state = y[..., :4] + a * self.B
-        reward = -((y[..., 4:] * state).sum(-1, keepdim=True) + self.R * (a * a))
-        out = next_state.abs() > self._bounds  # |p'| > p_max, |theta'| > theta_max (the others never)
-        return next_state, reward, out[..., 0:1] | out[..., 2:3]
+        a = action.to(state.dtype).clamp(-self.action_max, self.action_max)[..., 0]
+        # on the state's columns with scalar coefficients, each op one pass over the batch: no matmul (BLAS
+        # rounds differently for different batch sizes, and run r's numbers must not depend on how many runs
+        # share the batch), no [..., 4]-row broadcasts (a loop per row), no fused multiply-adds (their
+        # vectorised and scalar loops may round differently)
+        x = state.unbind(-1)
+        cols = []
+        for terms, b in zip(self._next_terms, self._action_terms):
+            cols.append(_combine([(x[j], c) for j, c in terms] + ([(a, b)] if b != 0.0 else []), a))
+        quad = _combine([(x[i] * x[j], c) for i, j, c in self._quad_terms], a)
+        reward = -(quad + self.R * (a * a)).unsqueeze(-1)
+        terminated = ((cols[0].abs() > self.p_max) | (cols[2].abs() > self.theta_max)).unsqueeze(-1)
+        return torch.stack(cols, -1), reward, terminated
+
+
+def _combine(terms: list[tuple[torch.Tensor, float]], like: torch.Tensor) -> torch.Tensor:
+    """``sum_k c_k t_k`` over ``(t_k, c_k)`` pairs, left to right (``0 * like`` for none)."""
+    out = None
+    for t, c in terms:
+        t = t if c == 1.0 else t * c
+        out = t if out is None else out + t
+    return torch.zeros_like(like) if out is None else out

@@ -284,3 +284,42 @@ def test_fast_auto_reset_equals_torchrl_generic_one(cls):
         ta, tb = a.maybe_reset(ta), EnvBase.maybe_reset(b, tb)
         assert set(ta.keys()) == set(tb.keys()) and (ta == tb).all(), t
     assert resets >= 6
+
+
+@pytest.mark.parametrize("cls", ENVS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_transition_rows_do_not_depend_on_the_batch_size(cls, dtype):
+    """Element r's step is bitwise the same alone and in batches whose vectorised loops end at different
+    rows (odd sizes around the SIMD widths, and a large one)."""
+    env = cls(dtype=dtype)
+    g = torch.Generator().manual_seed(0)
+    n = 1037
+    td = env.start_states(torch.rand(n, env.start_uniforms, generator=g, dtype=torch.float64))
+    if cls is CartPoleEnv:
+        td["state"] = td["state"] * 30  # far from the start box: many elements terminate
+        td["action"] = (torch.randn(n, 1, generator=g) * 2).to(dtype)
+    else:
+        td["action"] = torch.randint(0, 3, (n,), generator=g)
+    rows = [env.transition(td[i : i + 1]) for i in range(n)]
+    for size in (1, 3, 7, 9, 17, 33, n):
+        whole = env.transition(td[:size])
+        for key in ("state", "reward", "terminated", "observation"):
+            assert torch.equal(whole[key], torch.cat([r[key] for r in rows[:size]])), (size, key)
+    assert whole["terminated"].any() or cls is MountainCarEnv
+
+
+@pytest.mark.parametrize("cls", ENVS)
+def test_run_type_checks_runs_torchrl_own_output_processing(cls, monkeypatch):
+    """_step_proc_data skips TorchRL's generic pass only while run_type_checks is off (the default); on,
+    TorchRL's own pass (its spec type checks) runs on every step and passes."""
+    from torchrl.envs import EnvBase
+
+    calls = []
+    generic = EnvBase._step_proc_data
+    monkeypatch.setattr(EnvBase, "_step_proc_data", lambda self, td: calls.append(1) or generic(self, td))
+    env = cls(batch_size=(3,), seed=0)
+    env.rollout(4, break_when_any_done=False)
+    assert calls == []
+    env.run_type_checks = True
+    td = env.rollout(4, break_when_any_done=False)
+    assert len(calls) == 4 and td["next", "reward"].shape == (3, 4, 1)
