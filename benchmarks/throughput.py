@@ -11,8 +11,9 @@ gets); against gymnasium's
 Random actions (and the raw loop's start states) are drawn before the timed loop. For cart-pole the
 table also gives TorchRL's per-call floor: a minimal ``EnvBase`` (``FloorEnv``) through the same
 ``step_and_maybe_reset``, the ceiling of any env stepped through TorchRL. The machine is
-shared and noisy: each measurement is repeated ``--repeats`` times, ours and theirs interleaved,
-and the best rate is kept. Prints a table and writes ``throughput.json``.
+shared and noisy: rates are per second of this process's CPU time by default (``--clock wall`` for
+elapsed time), each measurement is repeated ``--repeats`` times, ours and theirs interleaved, and the
+best rate is kept. Prints a table and writes ``throughput.json``.
 
     python benchmarks/throughput.py --out benchmarks/results
 """
@@ -38,25 +39,28 @@ CHUNK = 50  # steps between clock reads
 POOL = 256  # pre-drawn action (and start) batches, cycled
 
 
-def _rate(step, n_envs: int, seconds: float) -> float:
+CLOCKS = {"cpu": time.process_time, "wall": time.perf_counter}
+
+
+def _rate(step, n_envs: int, seconds: float, clock=time.process_time) -> float:
     """Env steps per second of ``step()`` (one batched step of ``n_envs`` envs), after a warm-up."""
     for _ in range(CHUNK):
         step()
-    steps, t0 = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - t0) < seconds:
+    steps, t0 = 0, clock()
+    while (elapsed := clock() - t0) < seconds:
         for _ in range(CHUNK):
             step()
         steps += CHUNK
     return steps * n_envs / elapsed
 
 
-def _best(makers: dict, n_envs: dict, seconds: float, repeats: int) -> dict:
+def _best(makers: dict, n_envs: dict, seconds: float, repeats: int, clock=time.process_time) -> dict:
     """Best rate of each ``makers[name]()`` step function over ``repeats`` interleaved measurements."""
     steps = {name: make() for name, make in makers.items()}
     best = dict.fromkeys(makers, 0.0)
     for _ in range(repeats):
         for name, step in steps.items():
-            best[name] = max(best[name], _rate(step, n_envs[name], seconds))
+            best[name] = max(best[name], _rate(step, n_envs[name], seconds, clock))
     return best
 
 
@@ -181,6 +185,12 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=0.4, help="timed seconds per measurement")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best rate is kept")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="cpu",
+        help="cpu: this process's CPU time (what it ran, robust on a shared machine); wall: elapsed time",
+    )
     parser.add_argument("--compile", action="store_true", help="also the torch.compile'd transition (raw loop)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -201,7 +211,7 @@ def main() -> None:
             if cls is CartPoleEnv:
                 makers["floor"] = lambda n=n: floor_stepper(n)
             sizes = dict.fromkeys(makers, n) | {"baseline": n if cls is CartPoleEnv else 1}
-            best = _best(makers, sizes, args.seconds, args.repeats)
+            best = _best(makers, sizes, args.seconds, args.repeats, CLOCKS[args.clock])
             compiled, floor = best.get("compiled"), best.get("floor")
             rows.append(
                 {
@@ -240,6 +250,7 @@ def main() -> None:
         "threads": args.threads,
         "seconds_per_measurement": args.seconds,
         "repeats": args.repeats,
+        "clock": args.clock,
         "machine": platform.platform(),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
