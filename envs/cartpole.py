@@ -103,9 +103,7 @@ class CartPoleEnv(EpisodicEnv):
         self._next_terms = [[(j, c) for j, c in enumerate(row) if c != 0.0] for row in self.A.tolist()]
         self._action_terms = self.B.tolist()
         q = self.Q.tolist()
-        self._quad_terms = [
-            (i, j, q[i][i] if i == j else q[i][j] + q[j][i]) for i in range(4) for j in range(i, 4)
-        ]
+        self._quad_terms = [(i, j, q[i][i] if i == j else q[i][j] + q[j][i]) for i in range(4) for j in range(i, 4)]
         self._quad_terms = [t for t in self._quad_terms if t[2] != 0.0]
         self.R, self.p_max, self.theta_max = float(R), float(p_max), float(theta_max)
         self.action_max = float(action_max)
