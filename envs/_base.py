@@ -211,16 +211,17 @@ class EpisodicEnv(EnvBase):
         other elements and the entries that are not the env's keep theirs. Without the state entries
         (a hand-made TensorDict) ``auto_reset``'s generic path runs."""
         done = tensordict.get("done", None)
-        if done is None or any(tensordict.get(key, None) is None for key in _RESTART_KEYS):
+        olds = [tensordict.get(key, None) for key in _RESTART_KEYS]
+        if done is None or any(old is None for old in olds):
             return auto_reset(self, tensordict)
         rows = done.reshape(-1).nonzero().squeeze(-1)
         if not rows.numel():
             return tensordict
         fresh = self.start_states(self._streams.uniform_at(rows, self.start_uniforms).to(self.device))
         n = done.numel()
-        for key in _RESTART_KEYS:
+        for key, old in zip(_RESTART_KEYS, olds):
             value = fresh.get(key)
-            new = tensordict.get(key).clone()
+            new = old.clone()
             new.view(n, *value.shape[1:]).index_copy_(0, rows, value)
             tensordict.set(key, new)
         keep = ~done  # a restarted element is not done; the others keep their flags

@@ -98,8 +98,9 @@ class CartPoleEnv(EpisodicEnv):
         A, B = cartpole_matrices(tau_s, nu, g)
         for name, t in (("A", A), ("B", B), ("Q", Qt)):
             self.register_buffer(name, t.to(self.device, dtype))
-        # the non-zero coefficients of A, B and the quadratic form x^T Q x, read once: the step combines
-        # state columns with them (no multiplication by an exact 1, no term for an exact 0)
+        # the non-zero coefficients of A, B and the quadratic form x^T Q x, read once (the buffers are the
+        # model's record, the step uses these): the step combines state columns with them (no
+        # multiplication by an exact 1, no term for an exact 0)
         self._next_terms = [[(j, c) for j, c in enumerate(row) if c != 0.0] for row in self.A.tolist()]
         self._action_terms = self.B.tolist()
         q = self.Q.tolist()
