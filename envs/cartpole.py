@@ -98,6 +98,14 @@ class CartPoleEnv(EpisodicEnv):
         A, B = cartpole_matrices(tau_s, nu, g)
         for name, t in (("A", A), ("B", B), ("Q", Qt)):
             self.register_buffer(name, t.to(self.device, dtype))
+        # the non-zero coefficients of A, B and the quadratic form x^T Q x, read once (the buffers are the
+        # model's record, the step uses these): the step combines state columns with them (no
+        # multiplication by an exact 1, no term for an exact 0)
+        self._next_terms = [[(j, c) for j, c in enumerate(row) if c != 0.0] for row in self.A.tolist()]
+        self._action_terms = self.B.tolist()
+        q = self.Q.tolist()
+        self._quad_terms = [(i, j, q[i][i] if i == j else q[i][j] + q[j][i]) for i in range(4) for j in range(i, 4)]
+        self._quad_terms = [t for t in self._quad_terms if t[2] != 0.0]
         self.R, self.p_max, self.theta_max = float(R), float(p_max), float(theta_max)
         self.action_max = float(action_max)
         b = self.batch_size
@@ -114,16 +122,25 @@ class CartPoleEnv(EpisodicEnv):
 
         Returns ``(next_state [..., 4], reward [..., 1], terminated [..., 1])``.
         """
-        a = action.to(state.dtype).clamp(-self.action_max, self.action_max)
-        # column by column on [..., 4] rows, not matmuls (BLAS rounds a matmul differently for different
-        # batch sizes, and run r's numbers must not depend on how many runs share the batch) nor [..., 4, 4]
-        # broadcast products (4x the memory traffic): A x = sum_j x_j A[:, j], Q^T x = sum_j x_j Q[j, :]
-        x = [state[..., j : j + 1] for j in range(4)]
-        A, Q = self.A, self.Q
-        next_state = x[0] * A[:, 0] + x[1] * A[:, 1] + x[2] * A[:, 2] + x[3] * A[:, 3] + a * self.B
-        qx = x[0] * Q[0] + x[1] * Q[1] + x[2] * Q[2] + x[3] * Q[3]
-        reward = -(qx * state).sum(-1, keepdim=True) - self.R * a * a
-        terminated = ((next_state[..., 0].abs() > self.p_max) | (next_state[..., 2].abs() > self.theta_max)).unsqueeze(
-            -1
-        )
-        return next_state, reward, terminated
+        a = action.to(state.dtype).clamp(-self.action_max, self.action_max)[..., 0]
+        # on the state's columns with scalar coefficients, each op one pass over the batch: no matmul (BLAS
+        # rounds differently for different batch sizes, and run r's numbers must not depend on how many runs
+        # share the batch), no [..., 4]-row broadcasts (a loop per row), no fused multiply-adds (their
+        # vectorised and scalar loops may round differently)
+        x = state.unbind(-1)
+        cols = []
+        for terms, b in zip(self._next_terms, self._action_terms):
+            cols.append(_combine([(x[j], c) for j, c in terms] + ([(a, b)] if b != 0.0 else []), a))
+        quad = _combine([(x[i] * x[j], c) for i, j, c in self._quad_terms], a)
+        reward = -(quad + self.R * (a * a)).unsqueeze(-1)
+        terminated = ((cols[0].abs() > self.p_max) | (cols[2].abs() > self.theta_max)).unsqueeze(-1)
+        return torch.stack(cols, -1), reward, terminated
+
+
+def _combine(terms: list[tuple[torch.Tensor, float]], like: torch.Tensor) -> torch.Tensor:
+    """``sum_k c_k t_k`` over ``(t_k, c_k)`` pairs, left to right (``0 * like`` for none)."""
+    out = None
+    for t, c in terms:
+        t = t if c == 1.0 else t * c
+        out = t if out is None else out + t
+    return torch.zeros_like(like) if out is None else out
