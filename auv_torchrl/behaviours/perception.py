@@ -15,8 +15,9 @@ of delay): it is called once per control step, in time order, always with the sa
 layout, with optional noise, dropped frames (the vision system discards the image, 5.4: no
 detection that frame) and one frame of delay, drawn from per-vehicle streams. :class:`Navigator`
 turns the vehicle state and the sensor's reports into the behaviours' :class:`~.base.Stimuli`:
-(Theta, dTheta/dt, x_g, dx_g/dt) as in 6.2.1 (derivatives are finite differences between
-detections, Theta's modulo pi, everything clipped to the bounds of 6.2.1) and the detection counters.
+(Theta, dTheta/dt, x_g, dx_g/dt) by the cable env's own observe step (``envs.cable_tracking.env.observe``:
+finite differences, here between detections, Theta's modulo pi, clipped to the bounds of 6.2.1) and the
+detection counters.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from typing import NamedTuple
 import torch
 
 from ..envs.cable_tracking.camera import PinholeCamera
-from ..envs.cable_tracking.env import OBS_BOUNDS, RealityGap, wrap_half_pi
+from ..envs.cable_tracking.env import RealityGap, observe, wrap_half_pi
 from ..envs.cable_tracking.layouts import CableLayout, make_layout
 from ..random import BatchedStreams, run_seed
 from .base import Stimuli
@@ -271,13 +272,10 @@ class Navigator:
             big = torch.full((n,), 10**6, dtype=torch.long)
             self._last = (torch.zeros_like(meas), pose.new_zeros(n, 4), big, torch.zeros(n, dtype=torch.long))
         last_meas, last_obs, since, in_row = self._last
-        gap = (since + 1).to(pose.dtype)
+        elapsed = (since + 1).to(pose.dtype) * self.dt_s
+        # rates against the last detection if recent, else restarted at 0 (differences against itself)
         recent = (since < self.rate_gap_frames).unsqueeze(-1)
-        diff = torch.stack([wrap_half_pi(meas[:, 0] - last_meas[:, 0]), meas[:, 1] - last_meas[:, 1]], -1)
-        rates = torch.where(recent, diff / (gap.unsqueeze(-1) * self.dt_s), torch.zeros_like(diff))
-        obs = torch.stack([meas[:, 0], rates[:, 0], meas[:, 1], rates[:, 1]], -1)
-        bounds = torch.tensor(OBS_BOUNDS, dtype=pose.dtype)
-        obs = torch.maximum(torch.minimum(obs, bounds), -bounds)
+        obs = observe(meas, torch.where(recent, last_meas, meas), elapsed)
         d = detected.unsqueeze(-1)
         obs = torch.where(d, obs, last_obs)
         meas = torch.where(d, meas, last_meas)

@@ -4,7 +4,7 @@ The gymnasium id ``"auv_torchrl/CableTracking-v0"`` is registered on ``import au
 """
 
 from .camera import CableView, PinholeCamera
-from .env import CableTrackingEnv, RealityGap
+from .env import CableTrackingEnv, RealityGap, observe
 from .gym import CableTrackingGymEnv
 from .layouts import LAYOUTS, CableLayout, from_pieces, make_layout
 
@@ -18,4 +18,5 @@ __all__ = [
     "RealityGap",
     "from_pieces",
     "make_layout",
+    "observe",
 ]

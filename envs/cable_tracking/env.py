@@ -14,7 +14,8 @@ seeing it through the downward camera (``camera``). Every step of ``dt_s`` secon
    the image, 5.4) and the robot sees it one frame late;
 4. the observation (Theta, dTheta/dt, x_g, dx_g/dt) (6.2.1): derivatives are finite differences
    of the reported measurement (Theta's modulo pi), everything clipped to the bounds
-   |Theta| <= pi/2, |dTheta/dt| <= 1 rad/s, |x_g| <= 0.539, |dx_g/dt| <= 0.5.
+   |Theta| <= pi/2, |dTheta/dt| <= 1 rad/s, |x_g| <= 0.539, |dx_g/dt| <= 0.5 (:func:`observe`, which the
+   behaviours' navigator also calls).
 
 Rewards (both always computed; ``reward`` selects which is ``"reward"``):
 
@@ -191,6 +192,21 @@ class RealityGap:
 def wrap_half_pi(angle: torch.Tensor) -> torch.Tensor:
     """An angle modulo pi, in [-pi/2, pi/2) (Theta is a line's angle)."""
     return torch.remainder(angle + math.pi / 2, math.pi) - math.pi / 2
+
+
+def observe(
+    reported: torch.Tensor, previous: torch.Tensor, elapsed_s, bounds: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The cable observation (Theta, dTheta/dt, x_g, dx_g/dt) ``[..., 4]`` of 6.2.1 from the reported
+    (Theta, x_g) ``[..., 2]`` and an earlier report ``previous`` ``elapsed_s`` seconds before (a number or a
+    ``[...]`` tensor): finite differences (Theta's modulo pi, a line's angle), everything clipped to
+    ``bounds`` (default ``OBS_BOUNDS``). The env's step and the behaviours' navigator both observe with it."""
+    if bounds is None:
+        bounds = torch.tensor(OBS_BOUNDS, dtype=reported.dtype, device=reported.device)
+    d_theta = wrap_half_pi(reported[..., 0] - previous[..., 0])
+    d_x_g = reported[..., 1] - previous[..., 1]
+    obs = torch.stack([reported[..., 0], d_theta / elapsed_s, reported[..., 1], d_x_g / elapsed_s], -1)
+    return torch.maximum(torch.minimum(obs, bounds), -bounds)
 
 
 class CableTrackingEnv(EnvBase):
@@ -408,12 +424,10 @@ class CableTrackingEnv(EnvBase):
         noisy = torch.where(meas[..., 2:] > 0, torch.stack([theta, x_g, meas[..., 2]], -1), meas)
         return torch.where((u[..., 2:] < gap.drop_prob), frame, noisy)
 
-    def _observe(self, reported: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
-        """The vision system's report ``[..., 4]`` from the reported (Theta, x_g) and the previous report."""
-        d_theta = wrap_half_pi(reported[..., 0] - previous[..., 0])
-        d_x_g = reported[..., 1] - previous[..., 1]
-        obs = torch.stack([reported[..., 0], d_theta / self.dt_s, reported[..., 1], d_x_g / self.dt_s], -1)
-        return torch.maximum(torch.minimum(obs, self._bounds), -self._bounds)
+    def observe(self, reported: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+        """The observation ``[..., 4]`` of step 4 (module docstring) from the reported (Theta, x_g) ``[..., 2]``
+        and the previous step's: :func:`observe` over one ``dt_s``."""
+        return observe(reported, previous, self.dt_s, self._bounds)
 
     @staticmethod
     def in_zone(obs: torch.Tensor) -> torch.Tensor:
@@ -489,7 +503,7 @@ class CableTrackingEnv(EnvBase):
         """The state of vehicles at rest at ``pose`` ``[..., 6]`` (PIDs cleared, first frame measured)."""
         lead = pose.shape[:-1]
         meas = self._measure(pose)
-        report = self._observe(meas[..., :2], meas[..., :2])
+        report = self.observe(meas[..., :2], meas[..., :2])
         zero = torch.zeros(lead, dtype=pose.dtype, device=pose.device)
         vehicle = {k: (pose if k == "pose" else torch.zeros_like(pose)) for k in VEHICLE_KEYS}
         extra = {} if self._vision is None else self._vision.start_entries(lead, pose.device)
@@ -554,7 +568,7 @@ class CableTrackingEnv(EnvBase):
         if gap is not None:
             meas = self._perturb(meas, frame)
         reported = frame if (gap is not None and gap.delay_frames) else meas
-        report = self._observe(reported[..., :2], td.get("reported"))
+        report = self.observe(reported[..., :2], td.get("reported"))
         visible = reported[..., 2] > 0
         lost = ~visible
 

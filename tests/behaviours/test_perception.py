@@ -136,3 +136,31 @@ def test_vision_perception_rides_through_transient_failures_then_loses_the_cable
     assert sensor(poses(1), h).detected.all()
     seen = [bool(sensor(poses(1, y=3.0), h).detected) for _ in range(4)]  # no cable in view from here on
     assert seen == [True, True, False, False]  # two transient failures predicted through, then reset (5.4)
+
+
+def test_navigator_and_env_observe_the_same_numbers():
+    """One observe step (envs/cable_tracking/env.observe): the navigator fed the env's reported (Theta, x_g)
+    gives the env's observations, finite differences and clipping included."""
+    from auv_torchrl.envs.cable_tracking import CableTrackingEnv
+    from auv_torchrl.envs.cable_tracking.references import proportional_action
+
+    env = CableTrackingEnv("wide_left", batch_size=(3,), seed=1, dtype=torch.float64, start_heading_deg=60.0)
+    td = env.reset()
+    reports, observations = [td["reported"]], [td["observation"]]
+    for _ in range(40):
+        td = env.step(td.set("action", proportional_action(td["observation"])))["next"]
+        assert not td["done"].any()
+        reports.append(td["reported"])
+        observations.append(td["observation"])
+    frames = iter(reports)
+
+    def perception(pose, altitude):
+        r = next(frames)
+        return CableMeasurement(r[:, 0], r[:, 1], torch.ones(3, dtype=torch.bool))
+
+    nav = Navigator(perception, dt_s=env.dt_s)
+    vehicle = {"pose": poses(3), "velocity": torch.zeros(3, 6, dtype=torch.float64)}
+    cables = torch.stack([nav(vehicle, 0.1 * k).cable for k in range(len(reports))])
+    expected = torch.stack(observations)
+    assert (expected[:, :, [1, 3]].abs() > 0.01).all(-1).any()  # the rates are exercised
+    assert torch.equal(cables, expected)
