@@ -25,15 +25,19 @@ Example (a straight cable, the proportional reference controller as the follow p
     log, state = run_mission(auv, state, mission, Navigator(perception), max_steps=1500)
 """
 
+from .between_runs import CableEndTurn, select_vehicles
 from .base import Behaviour, Response, Stimuli, response, wrap_pi
 from .coordinator import Coordinator
 from .library import FollowCable, KeepAltitude, MoveToPoint, SearchCable, Turn180, as_policy
 from .mission import (
     CABLE_MISSION_PLACES,
     CABLE_MISSION_TRANSITIONS,
+    LONG_RUN_PLACES,
+    LONG_RUN_TRANSITIONS,
     Mission,
     MissionLog,
     cable_mission,
+    long_run_mission,
     near,
     run_mission,
 )
@@ -52,6 +56,9 @@ __all__ = [
     "Behaviour",
     "CABLE_MISSION_PLACES",
     "CABLE_MISSION_TRANSITIONS",
+    "CableEndTurn",
+    "LONG_RUN_PLACES",
+    "LONG_RUN_TRANSITIONS",
     "CableMeasurement",
     "CameraPerception",
     "Coordinator",
@@ -73,8 +80,10 @@ __all__ = [
     "VisionPerception",
     "as_policy",
     "cable_mission",
+    "long_run_mission",
     "near",
     "response",
     "run_mission",
+    "select_vehicles",
     "wrap_pi",
 ]

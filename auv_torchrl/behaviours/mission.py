@@ -87,9 +87,12 @@ class Mission:
         """``[N]`` the first marked place of each vehicle (a state-machine mission has one token)."""
         return (marking > 0).to(torch.long).argmax(-1)
 
-    def start(self, stimuli: Stimuli) -> torch.Tensor:
-        """The initial marking ``[N, P]``; resets the behaviours of the initial tasks."""
-        marking = self.net.initial_marking(stimuli.n)
+    def start(self, stimuli: Stimuli, marking: torch.Tensor | None = None) -> torch.Tensor:
+        """The initial marking ``[N, P]`` (``marking``, default the net's); resets the behaviours of its tasks."""
+        if marking is None:
+            marking = self.net.initial_marking(stimuli.n)
+        elif marking.shape != (stimuli.n, len(self.net.places)):
+            raise ValueError(f"marking: expected shape [{stimuli.n}, {len(self.net.places)}], got {list(marking.shape)}")
         self._reset(torch.zeros(len(self.names), stimuli.n, dtype=torch.bool), self.enabled(marking), stimuli)
         return marking
 
@@ -158,10 +161,14 @@ def run_mission(
     max_steps: int,
     stop_when_done: bool = True,
     callback: Callable | None = None,
+    marking: torch.Tensor | None = None,
+    hold_done: bool = False,
 ) -> tuple[MissionLog, object]:
     """Run ``mission`` on the vehicles of ``auv`` from ``state`` (``AUV.initial_state``) for at most
     ``max_steps`` control periods of ``navigator.dt_s``; stops early once every vehicle is done when
-    ``stop_when_done``. ``callback(step, stimuli, marking, fired)``, if given, is called after the
+    ``stop_when_done``. ``marking`` ``[N, P]`` starts the net elsewhere than its initial marking;
+    ``hold_done`` freezes a vehicle's state from the step it is done (it waits for the others, e.g. for
+    its next run, 6.4.5). ``callback(step, stimuli, marking, fired)``, if given, is called after the
     mission's step (e.g. an online learner updating from the follow behaviour's ``last_action``, with
     the run boundaries given by the transitions ``fired``). Returns the log and the final vehicle state."""
     if int(max_steps) != max_steps or max_steps < 1:
@@ -169,7 +176,7 @@ def run_mission(
     dt = navigator.dt_s
     navigator.reset()
     stimuli = navigator(state, 0.0)
-    marking = mission.start(stimuli)
+    marking = mission.start(stimuli, marking)
     logs = {k: [] for k in ("pose", "cable", "detected", "task", "enabled", "setpoint", "done")}
     fired_log = []
     for k in range(int(max_steps)):
@@ -191,7 +198,10 @@ def run_mission(
             ("done", done),
         ):
             logs[key].append(value.clone())
-        state = auv.step(state, setpoint.to(auv.dtype), dt)
+        stepped = auv.step(state, setpoint.to(auv.dtype), dt)
+        if hold_done:
+            stepped = stepped.apply(lambda new, old: torch.where(done.unsqueeze(-1), old, new), state)
+        state = stepped
         if stop_when_done and bool(done.all()):
             break
     log = MissionLog(**{k: torch.stack(v) for k, v in logs.items()}, fired=fired_log, dt_s=dt)
@@ -305,3 +315,61 @@ def cable_mission(
     }
     net = PetriNet(CABLE_MISSION_PLACES, CABLE_MISSION_TRANSITIONS, initial="approach")
     return Mission(net, tasks, behaviours, events, final=["stop"], coordinator=Coordinator(k))
+
+
+LONG_RUN_PLACES = ("follow_out", "turn_far", "follow_back", "turn_home")
+LONG_RUN_TRANSITIONS = {
+    "far_end": ("follow_out", "turn_far"),
+    "turned_far": ("turn_far", "follow_back"),
+    "home_end": ("follow_back", "turn_home"),
+    "turned_home": ("turn_home", "follow_out"),
+}
+
+
+def long_run_mission(
+    at_far_end: Event,
+    at_home_end: Event,
+    policy=None,
+    *,
+    altitude_m=0.8,
+    turn: Turn180 | None = None,
+    surge_mps: float = 0.3,
+    sway_max_mps: float = 0.3,
+    yaw_max_radps: float = 0.5,
+    action_key="action",
+) -> Mission:
+    """The learning long runs of 6.4.5 as a Petri net (places ``LONG_RUN_PLACES``, transitions
+    ``LONG_RUN_TRANSITIONS``): follow the cable out -> at its far end turn 180 deg -> follow it back -> at
+    its start turn -> follow out again, without end; every task with Keep-Altitude (``altitude_m``).
+    "Once the robot reaches the corner of the pool, it automatically disconnects the learning behavior and
+    enables another behavior which makes the robot turn 180 deg around the Z axis ... Then it enables the
+    learning behavior again and a new run starts" (6.4.5).
+
+    ``at_far_end`` / ``at_home_end`` are the events that end a run (e.g. ``CableTrackingEnv.at_run_end``);
+    ``turned_*`` fire on ``turn``'s goal (default ``Turn180()``). The follow tasks hold ``FollowCable(policy)``
+    when a policy is given; without one they hold Keep-Altitude alone: the learning behaviour then runs
+    outside the net, as the runner's env steps (``CableEndTurn``, ``training.long_run.long_runs``), and the
+    mission is stepped only between two runs, so that the learner sees the follow task's transitions only.
+    Final places: the follow tasks (a turn phase is done when the vehicle is back to following).
+    """
+    behaviours = {"keep_altitude": KeepAltitude(altitude_m, priority=5), "turn": turn or Turn180(priority=4)}
+    follow = ["keep_altitude"]
+    if policy is not None:
+        behaviours["follow"] = FollowCable(
+            policy, surge_mps, sway_max_mps, yaw_max_radps, priority=3, action_key=action_key
+        )
+        follow.append("follow")
+    tasks = {
+        "follow_out": follow,
+        "turn_far": ["keep_altitude", "turn"],
+        "follow_back": follow,
+        "turn_home": ["keep_altitude", "turn"],
+    }
+    events = {
+        "far_end": at_far_end,
+        "turned_far": behaviours["turn"].goal_reached,
+        "home_end": at_home_end,
+        "turned_home": behaviours["turn"].goal_reached,
+    }
+    net = PetriNet(LONG_RUN_PLACES, LONG_RUN_TRANSITIONS, initial="follow_out")
+    return Mission(net, tasks, behaviours, events, final=["follow_out", "follow_back"])

@@ -1,12 +1,24 @@
 """Online learning on the "real" vehicle in long runs (6.4.5 - 6.4.6): a learner transferred from the
-simulator (``select_run``) keeps learning along the cable while the world may change (the altitude)."""
+simulator (``select_run``) keeps learning along the cable while the world may change (the altitude).
+
+The long runs go through the mission of 6.4.5 (``auv_torchrl.behaviours.long_run_mission``): follow the
+cable (the learned behaviour: the learner acting and learning online on the runner's env steps) ->
+at the cable's end the learning behaviour is disconnected and the turn task turns the vehicle 180 deg
+(``CableEndTurn``: Turn180 and Keep-Altitude through the coordinator, on the env's own vehicles) ->
+follow back, and so on. The learner's episodes are the follow task's runs: an episode ends where
+following ends (the cable's end, a lost cable or the step cap) and the next starts where the turn
+ends; the turn's steps are never transitions of the learner."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
+from ..io import save_torch
 from .runner import BatchedRunner, Learner
 
 
@@ -31,27 +43,75 @@ def long_runs(
     altitude: Callable[[torch.Tensor], torch.Tensor] | None = None,
     record: dict | None = None,
     block: int = 256,
+    compile: bool = False,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_every: int = 50_000,
+    resume: bool = False,
+    until_step: int | None = None,
+    turns: list | None = None,
 ) -> tuple[BatchedRunner, dict[str, torch.Tensor]]:
-    """``runs`` long runs per test (the env's batch: one vehicle per test) learning online on the runner.
+    """``runs`` long runs per test (the env's batch: one vehicle per test) learning online on the runner,
+    with the mission's 180 deg turn between two runs (module docstring; ``env.turn_at_run_end``).
 
     ``altitude(run_count [tests]) -> [tests]`` gives the Keep-Depth target of each test from the runs it
     has completed (6.4.6): set, when it changes, for the running episode (the vehicle moves to it) and the
-    next starts. ``record`` ``{name: (key, column)}`` keeps that observation column after every step, with
-    ``"run"`` the run index it belongs to; returned ``[tests, steps]`` each.
+    next starts. ``record`` ``{name: (key, column)}`` keeps that observation column after every learning
+    step, with ``"run"`` the run index it belongs to; returned ``[tests, steps]`` each (with
+    ``compile=True`` the runner keeps no step TensorDict: ``record`` needs ``compile=False``). ``turns``, a
+    list, gets one entry per turn phase: ``{"step": the runner's step, "tests": [k], "steps": [k] control
+    steps each turn took, "start": [k, 6] and "end": [k, 6] poses}``.
+
+    ``checkpoint`` / ``checkpoint_every`` / ``resume`` / ``until_step`` are ``BatchedRunner.run``'s (a long
+    run split over sessions continues bit for bit); the recorded traces and turns are checkpointed beside
+    it (``<checkpoint>.long_run.pt``).
     """
+    if record and compile:
+        raise ValueError("record: the compiled runner keeps no step TensorDict; use compile=False to record")
     tests = env.batch_size[0]
     runner = BatchedRunner(
-        env, learners, runs=tests, episodes=runs, seed=seed, metrics=metrics, action_keys=action_keys, block=block
+        env,
+        learners,
+        runs=tests,
+        episodes=runs,
+        seed=seed,
+        metrics=metrics,
+        action_keys=action_keys,
+        block=block,
+        compile=compile,
     )
     record = record or {}
+    side = None if checkpoint is None else Path(f"{os.fspath(checkpoint)}.long_run.pt")
     rows = {name: [] for name in (*record, "run")}
-    current = {"count": runner.ep_count.clone(), "altitude": None}
+    log = [] if turns is None else turns
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        runner.load(checkpoint)
+        if side is not None and side.exists():
+            saved = torch.load(side, weights_only=True)
+            rows = {name: list(v.unbind(-1)) for name, v in saved["rows"].items()}
+            log.extend(saved["turns"])
+            env._streams.load_state_dict(saved["env_streams"])  # the reality gap's measurement noise
+    current = {"count": runner.ep_count.clone(), "altitude": None, "direction": runner.state["direction"].clone()}
+
+    def save_side() -> None:
+        if side is not None:
+            stacked = {name: torch.stack(v, -1) if v else torch.zeros(tests, 0) for name, v in rows.items()}
+            save_torch(side, {"rows": stacked, "turns": log, "env_streams": env._streams.state_dict()})
 
     def step(r: BatchedRunner) -> None:
-        nxt = r.last_step.get("next")
-        for name, (key, col) in record.items():
-            rows[name].append(nxt.get(key)[:, col].double())
-        rows["run"].append(current["count"])
+        if record:
+            nxt = r.last_step.get("next")
+            for name, (key, col) in record.items():
+                rows[name].append(nxt.get(key)[:, col].double())
+            rows["run"].append(current["count"])
+        # a completed run restarts with its direction reversed, where it ended: the mission turns it
+        flipped = (r.state["direction"] != current["direction"]).reshape(tests)
+        if bool(flipped.any()):
+            index = flipped.nonzero().squeeze(-1)
+            before = r.state["pose"][index]
+            turned, took = env.turn_at_run_end(_as_td(r), flipped)
+            r.state = {key: turned.get(key) for key in r.state}
+            log.append({"step": r.step_count, "tests": index, "steps": took, "start": before, "end": r.state["pose"][index]})
+        current["direction"] = r.state["direction"].clone()
         current["count"] = r.ep_count.clone()
         if altitude is not None:
             target = altitude(current["count"]).to(env.altitude_m)
@@ -59,15 +119,22 @@ def long_runs(
                 current["altitude"] = target
                 td = env.set_altitude(target, _as_td(r))
                 r.state["altitude"] = td.get("altitude")
+        if side is not None and r.step_count % checkpoint_every == 0:
+            save_side()  # the runner checkpoints after this callback
 
     if altitude is not None:
         current["altitude"] = altitude(current["count"]).to(env.altitude_m)
         runner.state["altitude"] = env.set_altitude(current["altitude"], _as_td(runner)).get("altitude")
-    runner.run(callback=step, check_every=1)  # stop at the last run's end (the traces end there)
-    return runner, {name: torch.stack(v, -1) for name, v in rows.items()}
+    runner.run(  # stop at the last run's end (the traces end there)
+        callback=step,
+        check_every=1,
+        checkpoint=checkpoint,
+        checkpoint_every=checkpoint_every,
+        until_step=until_step,
+    )
+    save_side()
+    return runner, {name: torch.stack(v, -1) for name, v in rows.items() if v}
 
 
 def _as_td(runner: BatchedRunner):
-    from tensordict import TensorDict
-
     return TensorDict(dict(runner.state), batch_size=runner.batch)

@@ -36,10 +36,16 @@ reported measurement says the cable is not in the image. Starts: a random point 
 cable from such a pose the start falls back to centred and aligned).
 
 Long runs (``long_run=True``, 6.4.5): an episode is one run along the cable from one end to the
-other (``end_margin_m`` short of each end; about 9 m of the default cable), truncated there or
-after ``long_run_max_steps``. The world persists across resets: after a completed run the next
-start turns the vehicle 180 deg where it stopped and the next run goes back along the cable;
-after a lost cable (or a first reset) the vehicle is put back at the start of its run. The
+other (``end_margin_m`` short of each end, ``at_run_end``; about 9 m of the default cable), truncated
+there or after ``long_run_max_steps``. The world persists across resets: after a completed run the
+next run starts where the vehicle is and goes back along the cable (``"direction"`` reversed); the
+180 deg turn between the two is not the env's but the mission's ("it automatically disconnects the
+learning behavior and enables another behavior which makes the robot turn 180 deg", 6.4.5):
+``start_states(u, previous)`` (pure, the runner's) leaves the vehicle where the run ended, and
+``turn_at_run_end`` runs the turn task of ``auv_torchrl.behaviours.CableEndTurn`` on the vehicle
+(TorchRL's resets call it; ``training.long_run.long_runs`` calls it between the runner's steps), so the
+learner never sees the turn's steps. After a lost cable (or a first reset) the vehicle is put back at
+the start of its run. The
 previous state comes in the TensorDict: ``start_states(u, previous=td)``, ``env.reset(td)``
 (``td["_reset"]`` marks the elements to restart) and TorchRL's own auto-reset (``rollout``,
 ``step_and_maybe_reset``: this env's ``maybe_reset`` hands ``_reset`` the whole TensorDict).
@@ -319,6 +325,7 @@ class CableTrackingEnv(EnvBase):
             else reality_gap.vehicle(self.batch_size, dtype, self.device)
         )
         self.observation_mode = observation
+        self._turn = None
         self._vision = None
         self._measurement_gap = reality_gap
         if observation == "vision":
@@ -429,6 +436,14 @@ class CableTrackingEnv(EnvBase):
         and the previous step's: :func:`observe` over one ``dt_s``."""
         return observe(reported, previous, self.dt_s, self._bounds)
 
+    def at_run_end(self, pose: torch.Tensor, direction) -> torch.Tensor:
+        """``[...]`` bool: vehicles at ``pose`` ``[..., 6]`` have reached the end of a long run going ``direction``
+        (+1: within ``end_margin_m`` of the cable's far end, -1: of its start; 6.4.5), by their progress
+        along the cable."""
+        s = self.layout.progress(pose[..., :2])
+        direction = torch.as_tensor(direction, device=pose.device)
+        return torch.where(direction > 0, s >= self.layout.length_m - self.end_margin_m, s <= self.end_margin_m)
+
     @staticmethod
     def in_zone(obs: torch.Tensor) -> torch.Tensor:
         """The reward-0 (and surge) zone of 6.2.1: |x_g| <= 0.15 and |Theta| <= 15 deg, ``[...]``."""
@@ -492,30 +507,38 @@ class CableTrackingEnv(EnvBase):
         hidden = self._measure(pose.to(self.dtype))[..., 2:] == 0
         centred = self._pose_seeing(point, heading, torch.zeros_like(delta), torch.zeros_like(x0), h)
         pose = torch.where(hidden, centred, pose).to(self.dtype)
-        if cont:
-            # the 180 deg turn where the run ended (6.4.5): same place, heading reversed, at rest
-            old = previous.get("pose")
-            turned = torch.cat([old[..., :5], old[..., 5:] + math.pi], -1)
-            pose = torch.where(completed.unsqueeze(-1), turned, pose)
-        return self._at_rest(pose, direction.to(self.dtype))
+        at_rest = {k: (pose if k == "pose" else torch.zeros_like(pose)) for k in VEHICLE_KEYS}
+        start = self.state_at(TensorDict(at_rest, batch_size=lead), direction.to(self.dtype))
+        if not cont:
+            return start
+        # a completed run: the world goes on where the run ended (the mission turns the vehicle, 6.4.5)
+        ended = self.state_at(previous.select(*VEHICLE_KEYS), direction.to(self.dtype))
+        return start.apply(
+            lambda a, b: torch.where(completed.reshape(*lead, *([1] * (a.dim() - len(lead)))), b, a), ended
+        )
 
-    def _at_rest(self, pose: torch.Tensor, direction: torch.Tensor) -> TensorDict:
-        """The state of vehicles at rest at ``pose`` ``[..., 6]`` (PIDs cleared, first frame measured)."""
+    def state_at(
+        self, vehicle: TensorDictBase, direction: torch.Tensor, altitude: torch.Tensor | None = None
+    ) -> TensorDict:
+        """The start of a run (batch ``*S``) for the AUV state ``vehicle`` (``VEHICLE_KEYS``) going ``direction``
+        ``[*S]`` (+1 along the cable, -1 back): step count 0, the first frame measured from its pose, the
+        vision filter reset, the Keep-Depth target ``altitude`` ``[*S]`` (default ``altitude_m``)."""
+        pose = vehicle.get("pose")
         lead = pose.shape[:-1]
+        altitude = self.altitude_m.expand(lead) if altitude is None else altitude.to(pose)
         meas = self._measure(pose)
         report = self.observe(meas[..., :2], meas[..., :2])
         zero = torch.zeros(lead, dtype=pose.dtype, device=pose.device)
-        vehicle = {k: (pose if k == "pose" else torch.zeros_like(pose)) for k in VEHICLE_KEYS}
         extra = {} if self._vision is None else self._vision.start_entries(lead, pose.device)
         return TensorDict(
-            **vehicle,
+            **{k: vehicle.get(k).clone() for k in VEHICLE_KEYS},
             **extra,
             measurement=report,
             frame=meas,
             reported=meas[..., :2].clone(),
             direction=direction.unsqueeze(-1),
             run_completed=torch.zeros((*lead, 1), dtype=torch.bool, device=pose.device),
-            altitude=self.altitude_m.expand(lead).unsqueeze(-1).clone(),
+            altitude=altitude.unsqueeze(-1).clone(),
             step_count=torch.zeros((*lead, 1), dtype=torch.int64, device=pose.device),
             **self._observations(report, meas[..., 2] > 0, zero, zero.clone()),
             batch_size=lead,
@@ -576,11 +599,7 @@ class CableTrackingEnv(EnvBase):
         cap = self.long_run_max_steps if self.long_run else self.max_steps
         completed = torch.zeros_like(lost)
         if self.long_run:
-            s = self.layout.progress(vehicle.get("pose")[..., :2])
-            completed = torch.where(
-                direction[..., 0] > 0, s >= self.layout.length_m - self.end_margin_m, s <= self.end_margin_m
-            )
-            completed = completed & visible
+            completed = self.at_run_end(vehicle.get("pose"), direction[..., 0]) & visible
         steps = count[..., 0]
         truncated = ((steps >= cap) | completed) & ~lost
 
@@ -624,7 +643,29 @@ class CableTrackingEnv(EnvBase):
                 "under a TransformedEnv step with env.step and env.reset(td) instead of the auto-reset"
             )
         u = self._streams.uniform(START_UNIFORMS, mask=mask).to(self.device)
-        return self.start_states(u, previous).update(not_done(self.batch_size, self.device))
+        start = self.start_states(u, previous)
+        if previous is not None:
+            turn = previous.get("run_completed").reshape(self.batch_size)
+            if mask is not None:
+                turn = turn & mask
+            if bool(turn.any()):  # the mission's 180 deg turn between the runs (6.4.5)
+                start, _ = self.turn_at_run_end(start, turn)
+        return start.update(not_done(self.batch_size, self.device))
+
+    def turn_at_run_end(self, state: TensorDictBase, mask: torch.Tensor) -> tuple[TensorDictBase, torch.Tensor]:
+        """``state`` (the env's batch) with the elements of ``mask`` ``[*batch_size]``, vehicles at the end of a
+        completed run (``start_states``' continuation), turned 180 deg by the mission's turn task
+        (``auv_torchrl.behaviours.CableEndTurn``, 6.4.5) and starting their next run where the turn ends;
+        and the control steps each turn took ``[k]`` (the masked elements in flat order; -1: unfinished)."""
+        if self._turn is None:
+            from auv_torchrl.behaviours import CableEndTurn  # the behaviours import this package
+
+            self._turn = CableEndTurn(self)
+        index = mask.reshape(-1).nonzero().squeeze(-1)
+        flat = state.reshape(-1).clone()
+        turned, steps, _ = self._turn(flat[index], index)
+        flat[index] = turned
+        return flat.reshape(state.batch_size), steps
 
     def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
         """TorchRL's auto-reset (``rollout``, ``step_and_maybe_reset``) by ``envs._base.auto_reset``; in

@@ -206,6 +206,8 @@ def test_proportional_controller_beats_doing_nothing_from_random_starts():
 
 
 def test_long_run_turns_180_and_goes_back():
+    """The reset after a completed run runs the mission's turn task (6.4.5): the vehicle, coming to a stop from
+    its surge, turns about its vertical axis to the reverse heading (Turn180's 5 deg) over the cable's end."""
     env = CableTrackingEnv(make_layout("straight", length_m=4.0), batch_size=(1,), seed=0, long_run=True)
     steps = run(env, proportional, 300)
     k = next(i for i, s in enumerate(steps) if bool(s["done"]))
@@ -213,7 +215,10 @@ def test_long_run_turns_180_and_goes_back():
     end = pose(steps[k])[0]
     td = env.reset(steps[k].clone().set("_reset", torch.ones(1, 1, dtype=torch.bool)))
     start = pose(td)[0]
-    assert torch.allclose(start[:2], end[:2]) and float(start[5] - end[5]) == pytest.approx(math.pi)
+    # stopping from 0.3 m/s takes a few decimetres; no lateral motion is commanded
+    assert 0 < float(start[0] - end[0]) < 0.4 and abs(float(start[1] - end[1])) < 0.05
+    assert abs(float(start[5] - end[5]) - math.pi) < math.radians(5.0)
+    assert bool(td["cable_visible"][0]) and td["direction"].item() == -1.0
     back = run(env, proportional, 300, td)
     k2 = next(i for i, s in enumerate(back) if bool(s["done"]))
     assert bool(back[k2]["truncated"])
@@ -315,8 +320,8 @@ def test_bad_input_raises():
 
 
 def test_long_run_continues_through_torchrl_auto_reset():
-    """rollout's auto-reset hands the env the previous state: a completed run turns 180 deg in place
-    and the next run goes back (6.4.5), as with an explicit env.reset(td)."""
+    """rollout's auto-reset hands the env the previous state: a completed run turns 180 deg (the mission's
+    turn task) and the next run goes back (6.4.5), as with an explicit env.reset(td)."""
     env = CableTrackingEnv(make_layout("straight", length_m=4.0), batch_size=(2,), seed=0, long_run=True)
     policy = TensorDictModule(proportional, in_keys=["observation"], out_keys=["action"])
     td = env.rollout(260, policy, break_when_any_done=False)
@@ -324,7 +329,7 @@ def test_long_run_continues_through_torchrl_auto_reset():
     k = int(done.float().argmax())
     assert done.any() and bool(td["next", "run_completed"][0, k]) and bool(td["next", "truncated"][0, k])
     end, start = td["next", "pose"][0, k], td["pose"][0, k + 1]
-    assert torch.allclose(start[:2], end[:2]) and float(start[5] - end[5]) == pytest.approx(math.pi)
+    assert float((start[:2] - end[:2]).norm()) < 0.4 and abs(float(start[5] - end[5]) - math.pi) < math.radians(5.0)
     assert td["direction"][0, k + 1].item() == -1.0 and td["direction"][0, k].item() == 1.0
     # under a transform TorchRL strips the state from the reset's input: a clear error, not a silent restart
     base = CableTrackingEnv(make_layout("straight", length_m=4.0), batch_size=(2,), seed=0, long_run=True)
@@ -402,7 +407,7 @@ def test_importable_from_the_envs_package():
 
 
 def test_gymnasium_long_run_reset_continues_the_world():
-    """Through gymnasium, an unseeded reset after a completed long run turns the vehicle where it stopped."""
+    """Through gymnasium, an unseeded reset after a completed long run turns the vehicle (the mission) where it stopped."""
     env = gymnasium.make(
         "auv_torchrl/CableTracking-v0", layout=make_layout("straight", length_m=4.0), long_run=True
     ).unwrapped
@@ -415,7 +420,7 @@ def test_gymnasium_long_run_reset_continues_the_world():
     end = env._td["pose"].clone()
     env.reset()
     start = env._td["pose"]
-    assert torch.allclose(start[:2], end[:2]) and float(start[5] - end[5]) == pytest.approx(math.pi)
+    assert float((start[:2] - end[:2]).norm()) < 0.4 and abs(float(start[5] - end[5]) - math.pi) < math.radians(5.0)
     env.reset(seed=0)  # a seeded reset starts afresh at the start of the cable
     assert float(env._td["direction"]) == 1.0 and float(env._td["pose"][0]) < 1.0
 

@@ -1,0 +1,127 @@
+"""The long runs of 6.4.5 through the mission: the learner follows the cable, the turn task turns the vehicle at
+each end between two runs, the learner sees none of the turn's steps, and a split run resumes bit for bit."""
+
+import math
+
+import pytest
+import torch
+
+from auv_torchrl.envs.cable_tracking import CableTrackingEnv, RealityGap, make_layout
+from auv_torchrl.envs.cable_tracking.references import PROPORTIONAL_GAINS
+from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
+from auv_torchrl.objectives import NACLoss
+from auv_torchrl.training.cable import DOFS
+from auv_torchrl.training.long_run import long_runs
+from auv_torchrl.training.runner import Learner
+
+LENGTH, MARGIN = 3.0, 0.5
+
+
+def make_env(tests):
+    return CableTrackingEnv(
+        make_layout("straight", length_m=LENGTH),
+        reward="continuous",
+        long_run=True,
+        long_run_max_steps=400,
+        end_margin_m=MARGIN,
+        reality_gap=RealityGap(seed=4),
+        batch_size=(tests,),
+        seed=3,
+        start_heading_deg=10.0,
+        start_fraction=0.3,
+    )
+
+
+class Spy(NACLoss):
+    """NAC that keeps the (test, pose) of every transition it learns from."""
+
+    seen: list
+
+    def online_gradient(self, td):
+        self.seen.append(td["pose"].clone())
+        return super().online_gradient(td)
+
+
+def learners(tests):
+    out = []
+    gains = {"sway": PROPORTIONAL_GAINS[:2], "yaw": PROPORTIONAL_GAINS[2:]}
+    for d in DOFS:
+        policy = LinearGaussian(2, 1, 0.05, batch_shape=(tests,), init_bound=1.0)
+        with torch.no_grad():
+            policy.mean.K.copy_(torch.tensor(gains[d], dtype=policy.mean.K.dtype).expand_as(policy.mean.K))
+        actor = PolicyActor(policy, in_keys=f"observation_{d}", out_keys=(f"action_{d}", f"action_{d}_log_prob"))
+        loss = Spy(actor, QuadraticFeatures(2))
+        loss.set_keys(action=f"action_{d}", reward=f"reward_{d}", observation=f"observation_{d}")
+        loss.seen = []
+        out.append(Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=1e-3)))
+    return out
+
+
+def run(tests, runs, **kw):
+    env, ls, turns = make_env(tests), learners(tests), []
+    runner, traces = long_runs(
+        env,
+        ls,
+        runs=runs,
+        seed=1,
+        metrics={d: f"reward_{d}" for d in DOFS},
+        action_keys=[f"action_{d}" for d in DOFS],
+        record={"theta": ("observation", 0)},
+        turns=turns,
+        **kw,
+    )
+    return env, ls, runner, traces, turns
+
+
+def test_the_mission_turns_at_each_cable_end_and_the_learner_never_sees_a_turn():
+    runs = 5
+    env, ls, runner, _, turns = run(1, runs)
+    assert runner.ep_count.tolist() == [runs]
+    # every run is completed at a cable end and followed by one turn: as many turns as runs of L - 2 margin
+    assert len(turns) == runs
+    starts = torch.cat([t["start"] for t in turns])
+    s = env.layout.progress(starts[:, :2].double())
+    ends = [bool(x >= LENGTH - MARGIN) for x in s]
+    assert ends == [True, False, True, False, True] and all(bool(x <= MARGIN) for x in s[1::2])
+    took = torch.cat([t["steps"] for t in turns])
+    assert (took > 0).all()
+    for t in turns:  # the heading turned by pi (the turn task's goal, within its 5 deg)
+        dyaw = (t["end"][:, 5] - t["start"][:, 5]).abs()
+        assert float(dyaw.sub(math.pi).abs().max()) < math.radians(6.0)
+    # the learner's transitions: one per runner step, the heading moving at most yaw_max dt between two of
+    # them, except across a turn, where it jumps by pi: the turn's steps are none of the learner's
+    seen = torch.stack(ls[0].loss.seen)[:, 0]
+    assert seen.shape[0] == runner.step_count and torch.equal(torch.stack(ls[1].loss.seen)[:, 0], seen)
+    step = (seen[1:, 5] - seen[:-1, 5]).abs()
+    jumps = (step > 0.2).nonzero().squeeze(-1)
+    assert jumps.numel() == runs - 1  # the last turn comes after the last learning step
+    assert float((step[jumps] - math.pi).abs().max()) < math.radians(6.0)
+    assert float(step[step <= 0.2].max()) <= env.yaw_max_radps * env.dt_s * 1.5
+    steps_per_run = runner.step_count / runs  # ~ (L - 2 margin) / surge at the surge speed
+    assert (LENGTH - 2 * MARGIN) / env.surge_mps / env.dt_s <= steps_per_run <= 2 * (LENGTH - 2 * MARGIN) / (
+        env.surge_mps * env.dt_s
+    )
+
+
+def test_a_split_long_run_resumes_bit_for_bit(tmp_path):
+    ck = tmp_path / "ck.pt"
+    _, whole, runner, traces, turns = run(2, 3)
+    assert len(turns) >= 2
+    first = turns[0]["step"]
+    run(2, 3, checkpoint=ck, until_step=first + 5)  # stopped after the first turn
+    _, resumed, again, traces2, turns2 = run(2, 3, checkpoint=ck, resume=True)
+    assert again.step_count == runner.step_count
+    for a, b in zip(whole, resumed):
+        for (k, x), y in zip(a.loss.state_dict().items(), b.loss.state_dict().values()):
+            assert torch.equal(x, y), k
+    for d in DOFS:
+        assert torch.equal(runner.metrics[d].nan_to_num(7.0), again.metrics[d].nan_to_num(7.0))
+    assert torch.equal(traces["theta"], traces2["theta"]) and torch.equal(traces["run"], traces2["run"])
+    assert [t["step"] for t in turns] == [t["step"] for t in turns2]
+    for a, b in zip(turns, turns2):
+        assert torch.equal(a["end"], b["end"]) and torch.equal(a["steps"], b["steps"])
+
+
+def test_record_needs_the_eager_runner():
+    with pytest.raises(ValueError, match="record"):
+        run(1, 1, compile=True)
