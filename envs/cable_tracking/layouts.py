@@ -9,7 +9,13 @@ thesis's: ``straight`` (the training cable of 6.2 and 6.4.4, and the ~9 m corner
 the long runs of 6.4.5) and the four of fig. 52 (6.4.6): ``chicane_left`` / ``chicane_right``
 (two close turns, the first to the left / right, back to the original heading) and ``wide_right`` /
 ``wide_left`` (one wide turn). The thesis gives no dimensions; the defaults fit the ~9 m pool
-diagonal of 6.4.5 and are arguments of :func:`make_layout`.
+diagonal of 6.4.5 and are arguments of :func:`make_layout`. The chicanes' turns have a 3 m radius:
+the vision system of 5.4 finds the cable as two long straight alignments ("given its rigidity and
+shape, strong alignments can be expected near its sides"), and the thesis's robot tracked every
+configuration of fig. 52 with it (6.4.6), so its chicanes were straight enough, across the camera's
+footprint, for that test. Across the 0.72 m the 160 x 120 image spans along the cable at 0.8 m, a 1 m
+radius bows the cable by 12 pixels, more than its own 9-pixel width, and no pair of long straight
+alignments is found; a 3 m radius bows it by 4 (``recipes/vision.py``'s report gives the measurements).
 """
 
 from __future__ import annotations
@@ -140,8 +146,8 @@ def make_layout(
     Args:
         name: one of :data:`LAYOUTS`.
         length_m: total cable length (default 9 m, the pool diagonal of 6.4.5).
-        curvature_per_m: curvature of the turns (default 1.0 /m for the chicanes' close turns,
-            0.25 /m for the wide turns).
+        curvature_per_m: curvature of the turns (default 1/3 per m, a 3 m radius, for the chicanes' close
+            turns; 0.25 per m for the wide turns).
         turn_deg: heading change of each turn (default 45 deg for the chicanes, 60 deg for the wide turns).
         thickness_m: cable diameter.
         ds_m: polyline resolution.
@@ -153,7 +159,7 @@ def make_layout(
     if name == "straight":
         return from_pieces([(length_m, 0.0)], name=name, thickness_m=thickness_m, ds_m=ds_m)
     chicane = name.startswith("chicane")
-    k = curvature_per_m if curvature_per_m is not None else (1.0 if chicane else 0.25)
+    k = curvature_per_m if curvature_per_m is not None else (1.0 / 3.0 if chicane else 0.25)
     turn = math.radians(turn_deg if turn_deg is not None else (45.0 if chicane else 60.0))
     if k <= 0 or turn <= 0:
         raise ValueError(f"curvature_per_m and turn_deg: must be > 0, got {k} and {math.degrees(turn)}")

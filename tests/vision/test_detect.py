@@ -181,3 +181,24 @@ def test_roi_directions_fold_into_opencvs_theta_range(detector):
     centre = math.atan2(math.sin(1.0) * sy, math.cos(1.0) * sx)  # the normal's direction in pixel units
     assert np_win[1][0] == pytest.approx([centre - half, centre + half]) and np_win[1][1] == [0.0, 0.0]
     assert np_win[2][0] == pytest.approx([0.0, math.pi])  # wider than a half turn: every direction
+
+
+@pytest.mark.parametrize("name", ["chicane_left", "chicane_right"])
+def test_the_chicanes_of_fig_52_are_detected_along_their_turns(renderer, detector, name):
+    """The default chicanes (3 m radius) stay within what 5.4's two-straight-alignments test finds: over the
+    curved part, from poses near the cable (0.8 m, heading within 15 deg, the cable within 0.15 h of the
+    centre), the cable is detected and its line is the visible curve's least-squares line within 2 deg."""
+    layout = make_layout(name)
+    g = torch.Generator().manual_seed(5)
+    n, arc = 60, math.radians(45.0) * 3.0
+    lead = (layout.length_m - 2 * arc) / 2
+    u = torch.rand(n, 3, generator=g, dtype=torch.float64)
+    point, heading = layout.locate(lead + 2 * arc * u[:, 0])
+    h = torch.full((n,), 0.8, dtype=torch.float64)
+    yaw = heading + math.radians(15.0) * (2 * u[:, 1] - 1)
+    xy = point + (0.15 * h * (2 * u[:, 2] - 1)).unsqueeze(-1) * torch.stack([-heading.sin(), heading.cos()], -1)
+    m = detector.detect(renderer.render(layout, xy, yaw, h, generator=g))
+    truth = _truth(renderer, layout, xy, yaw, h)
+    assert m["detected"].float().mean() >= 0.95
+    err = (m["theta"].double() - truth.theta).abs()[m["detected"]]
+    assert float(torch.minimum(err, math.pi - err).median()) < math.radians(2.0)
