@@ -12,27 +12,13 @@ import math
 
 import torch
 
-from auv_torchrl.envs.cable_tracking import CableTrackingEnv
-from auv_torchrl.envs.cable_tracking.references import proportional_action
+from auv_torchrl.envs.cable_tracking.references import episode_returns, proportional_action
 
 
-@torch.no_grad()
-def episode_returns(episodes: int, seed: int, **kwargs) -> dict[str, torch.Tensor]:
+def returns(episodes: int, seed: int, **kwargs) -> dict[str, torch.Tensor]:
     """Per-episode discrete and continuous returns and the step at which the cable was lost (-1: never)."""
-    env = CableTrackingEnv(batch_size=(episodes,), seed=seed, **kwargs)
-    td = env.reset()
-    out = {k: torch.zeros(episodes, dtype=torch.float64) for k in ("discrete", "continuous")}
-    alive = torch.ones(episodes, dtype=torch.bool)
-    lost_at = torch.full((episodes,), -1)
-    for step in range(env.max_steps):
-        td = env.transition(td.set("action", proportional_action(td["observation"])))
-        out["discrete"] += td["reward"][:, 0].double() * alive
-        out["continuous"] += (td["reward_sway"] + td["reward_yaw"])[:, 0].double() * alive
-        lost = td["terminated"][:, 0] & alive
-        lost_at[lost] = step + 1
-        alive &= ~td["terminated"][:, 0]
-    out["lost_at"] = lost_at
-    return out
+    d = episode_returns(proportional_action, episodes, seed, reward="discrete", **kwargs)
+    return {"discrete": d["reward"], "continuous": d["sway"] + d["yaw"], "lost_at": d["lost_at"]}
 
 
 def ci95(x: torch.Tensor) -> list[float]:
@@ -48,7 +34,7 @@ def main() -> None:
     a = p.parse_args()
     res = {}
     for mode in ("geometric", "vision"):
-        r = episode_returns(a.episodes, a.seed, layout=a.layout, observation=mode)
+        r = returns(a.episodes, a.seed, layout=a.layout, observation=mode)
         res[mode] = {
             "discrete_mean_ci95": ci95(r["discrete"]),
             "continuous_mean_ci95": ci95(r["continuous"]),

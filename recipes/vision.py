@@ -36,6 +36,7 @@ import matplotlib.pyplot as plt
 import torch
 
 from auv_torchrl.envs.cable_tracking.layouts import make_layout
+from auv_torchrl.envs.cable_tracking.references import episode_returns, proportional_action
 from auv_torchrl.io import save_figure, write_json, write_text
 from auv_torchrl.training.cli import apply_preset, parse_args
 from auv_torchrl.training.report import print_summary
@@ -57,6 +58,8 @@ TARGETS = {
     "frames_per_cpu_s": (">=", 500.0),
 }
 CURVED = ("chicane_left", "chicane_right", "wide_right", "wide_left")
+CHICANE_RADII_M = (3.0, 1.0)
+"""The chicanes' turn radius: the default of ``make_layout`` (first) and the 1 m it replaced (the report's decision)."""
 # harder scenes than the default (cable 0.15 on a 0.6 +- 0.08 seabed, noise 0.02, blur 0.8 px): informative rows
 SCENES = {
     "textured seabed": dict(seabed_contrast=0.2),
@@ -92,9 +95,19 @@ class Args:
     """lowest altitude of the random poses"""
     altitude_max_m: float = 1.2
     """highest altitude (the thesis flies at 0.8 m, and 1.2 m in 6.4.6)"""
+    chicane_episodes: int = 50
+    """vision episodes (150 steps) per chicane and radius under the proportional controller (the loss rate)"""
 
 
-QUICK = dict(frames=300, empty_frames=300, curved_frames=50, scene_frames=100, track_vehicles=100, track_steps=6)
+QUICK = dict(
+    frames=300,
+    empty_frames=300,
+    curved_frames=50,
+    scene_frames=100,
+    track_vehicles=100,
+    track_steps=6,
+    chicane_episodes=4,
+)
 
 
 def _errors(m, truth):
@@ -167,38 +180,68 @@ def scenes(args: Args, tracker, g):
 
 
 def curved(args: Args, renderer, tracker, g):
-    """Per curved layout: random poses over the cable (heading within 30 deg of it, the cable within
-    the middle half of the image), counted where the camera sees at least 0.5 normalised units of it."""
+    """Per curved layout of fig. 52: ``curved_layout``'s measurement."""
     rows, samples = {}, []
     for name in CURVED:
-        lay = make_layout(name)
-        dets, th, xg, seen = [], [], [], 0
-        for start in range(0, args.curved_frames, args.batch):
-            n = min(args.batch, args.curved_frames - start)
-            u = torch.rand(n, 4, generator=g, dtype=torch.float64)
-            point, heading = lay.locate(lay.length_m * (0.1 + 0.8 * u[:, 0]))
-            h = args.altitude_min_m + (args.altitude_max_m - args.altitude_min_m) * u[:, 1]
-            yaw = heading + math.radians(30) * (2 * u[:, 2] - 1)
-            lateral = 0.25 * h * (2 * u[:, 3] - 1)  # metres to the side of the cable point
-            xy = point + lateral.unsqueeze(-1) * torch.stack([-heading.sin(), heading.cos()], -1)
-            truth = renderer.camera.view(lay.segments_m, xy, yaw, h, lay.thickness_m)
-            keep = truth.visible_length >= 0.5
-            img = renderer.render(lay, xy, yaw, h, generator=g)
-            m = tracker.detector.detect(img)
-            d, e_th, e_xg = _errors(m, truth)
-            d, e_th, e_xg = d[keep], e_th[keep], e_xg[keep]
-            seen += int(keep.sum())
-            dets.append(d), th.append(e_th[d]), xg.append(e_xg[d])
-            if start == 0:
-                samples.append((img[:1], m[:1], truth, name))
-        det, th, xg = torch.cat(dets), torch.cat(th), torch.cat(xg)
-        rows[name] = {
-            "frames": seen,
-            "detection_rate": float(det.float().mean()) if seen else None,
-            "theta_error_deg_median": math.degrees(float(th.median())) if th.numel() else None,
-            "x_g_error_median": float(xg.median()) if xg.numel() else None,
-        }
+        rows[name], sample = curved_layout(args, renderer, tracker, g, make_layout(name))
+        samples.append(sample)
     return rows, samples
+
+
+def curved_layout(args: Args, renderer, tracker, g, lay):
+    """Random poses over the cable (heading within 30 deg of it, the cable within the middle half of the
+    image), counted where the camera sees at least 0.5 normalised units of it; and a sample frame."""
+    name, sample = lay.name, None
+    dets, th, xg, seen = [], [], [], 0
+    for start in range(0, args.curved_frames, args.batch):
+        n = min(args.batch, args.curved_frames - start)
+        u = torch.rand(n, 4, generator=g, dtype=torch.float64)
+        point, heading = lay.locate(lay.length_m * (0.1 + 0.8 * u[:, 0]))
+        h = args.altitude_min_m + (args.altitude_max_m - args.altitude_min_m) * u[:, 1]
+        yaw = heading + math.radians(30) * (2 * u[:, 2] - 1)
+        lateral = 0.25 * h * (2 * u[:, 3] - 1)  # metres to the side of the cable point
+        xy = point + lateral.unsqueeze(-1) * torch.stack([-heading.sin(), heading.cos()], -1)
+        truth = renderer.camera.view(lay.segments_m, xy, yaw, h, lay.thickness_m)
+        keep = truth.visible_length >= 0.5
+        img = renderer.render(lay, xy, yaw, h, generator=g)
+        m = tracker.detector.detect(img)
+        d, e_th, e_xg = _errors(m, truth)
+        d, e_th, e_xg = d[keep], e_th[keep], e_xg[keep]
+        seen += int(keep.sum())
+        dets.append(d), th.append(e_th[d]), xg.append(e_xg[d])
+        if start == 0:
+            sample = (img[:1], m[:1], truth, name)
+    det, th, xg = torch.cat(dets), torch.cat(th), torch.cat(xg)
+    return {
+        "frames": seen,
+        "detection_rate": float(det.float().mean()) if seen else None,
+        "theta_error_deg_median": math.degrees(float(th.median())) if th.numel() else None,
+        "x_g_error_median": float(xg.median()) if xg.numel() else None,
+    }, sample
+
+
+def chicanes(args: Args, renderer, tracker, g):
+    """The chicanes' radius, measured (``CHICANE_RADII_M``): per radius and chicane, the detection rate of
+    ``curved_layout`` and, over ``chicane_episodes`` episodes of ``CableTrackingEnv(observation="vision")``
+    under the proportional reference controller, how many lose the cable and at which step (median)."""
+    rows = {}
+    for radius in CHICANE_RADII_M:
+        for name in ("chicane_left", "chicane_right"):
+            lay = make_layout(name, curvature_per_m=1.0 / radius)
+            det, _ = curved_layout(args, renderer, tracker, g, lay)
+            ep = episode_returns(
+                proportional_action, args.chicane_episodes, args.seed, layout=lay, observation="vision"
+            )
+            lost = ep["lost_at"][ep["lost_at"] > 0]
+            rows[f"{name}, radius {radius:g} m"] = {
+                "radius_m": radius,
+                "default": radius == CHICANE_RADII_M[0],
+                "detection_rate": det["detection_rate"],
+                "episodes": args.chicane_episodes,
+                "lost": int(lost.numel()),
+                "lost_at_step_median": float(lost.double().median()) if lost.numel() else None,
+            }
+    return rows
 
 
 def tracking(args: Args, renderer, tracker, g):
@@ -346,6 +389,32 @@ def report(summary: dict, args: Args) -> str:
         )
     lines += [
         "",
+        "## Chicanes: the turn radius (decision)",
+        "",
+        'The thesis gives no dimensions for fig. 52\'s chicanes ("close cable turns", 6.4.6). Its vision system '
+        '(5.4) accepts the cable as two long, nearly parallel straight alignments ("given its rigidity and shape, '
+        'strong alignments can be expected near its sides"), and with it the robot tracked all four '
+        "configurations (6.4.6, figs. 53-54): the thesis's chicanes were straight enough across the camera's "
+        "footprint for that test. At 0.8 m the image spans 0.72 m along the cable; a 1 m radius bows the cable "
+        "by 12 pixels there, more than its 9-pixel width, and no pair of straight alignments exists over the "
+        "turns. Decision: milder chicanes matching the thesis, 3 m radius (45 deg turns; the wide turns are "
+        "4 m), the default of `make_layout`; no curve-capable acceptance (it would not be the thesis's "
+        "detector) and no higher `max_failures` (the turns last several seconds of images, beyond any "
+        "transient-failure limit).",
+        "",
+        "| chicane | detection rate (curved-layout frames) | episodes | lost the cable | median step of the loss |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, r in summary["chicanes"].items():
+        lines.append(
+            f"| {name}{' (default)' if r['default'] else ''} | {fmt(r['detection_rate'], '.3f')} | {r['episodes']} "
+            f"| {r['lost']} | {fmt(r['lost_at_step_median'], '.0f')} |"
+        )
+    lines += [
+        "",
+        'Episodes: `CableTrackingEnv(layout, observation="vision")`, 150 steps from the env\'s random starts, '
+        "the proportional reference controller.",
+        "",
         "## Harder scenes (default detector; informative)",
         "",
         "| scene | render settings | detection rate | false detection rate | median |Theta| error (deg) "
@@ -395,6 +464,7 @@ def main(args: Args) -> dict:
     straight, straight_samples = straight_in_view(args, renderer, tracker, g)
     empty, empty_samples = without_cable(args, renderer, tracker, g)
     curved_rows, curved_samples = curved(args, renderer, tracker, g)
+    chicane_rows = chicanes(args, renderer, tracker, g)
     scene_rows = scenes(args, tracker, g)
     track = tracking(args, renderer, tracker, g)
     fig = figure(out / "frames.png", renderer, straight_samples, empty_samples, curved_samples)
@@ -412,6 +482,7 @@ def main(args: Args) -> dict:
         "straight": straight,
         "without_cable": empty,
         "curved": curved_rows,
+        "chicanes": chicane_rows,
         "scenes": scene_rows,
         "tracking": track,
         "figures": [str(fig)],

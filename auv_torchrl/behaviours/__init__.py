@@ -25,8 +25,8 @@ Example (a straight cable, the proportional reference controller as the follow p
     log, state = run_mission(auv, state, mission, Navigator(perception), max_steps=1500)
 """
 
-from .between_runs import CableEndTurn, select_vehicles
 from .base import Behaviour, Response, Stimuli, response, wrap_pi
+from .between_runs import CableEndTurn, select_vehicles
 from .coordinator import Coordinator
 from .library import FollowCable, KeepAltitude, MoveToPoint, SearchCable, Turn180, as_policy
 from .mission import (

@@ -92,7 +92,9 @@ class Mission:
         if marking is None:
             marking = self.net.initial_marking(stimuli.n)
         elif marking.shape != (stimuli.n, len(self.net.places)):
-            raise ValueError(f"marking: expected shape [{stimuli.n}, {len(self.net.places)}], got {list(marking.shape)}")
+            raise ValueError(
+                f"marking: expected shape [{stimuli.n}, {len(self.net.places)}], got {list(marking.shape)}"
+            )
         self._reset(torch.zeros(len(self.names), stimuli.n, dtype=torch.bool), self.enabled(marking), stimuli)
         return marking
 
@@ -200,7 +202,8 @@ def run_mission(
             logs[key].append(value.clone())
         stepped = auv.step(state, setpoint.to(auv.dtype), dt)
         if hold_done:
-            stepped = stepped.apply(lambda new, old: torch.where(done.unsqueeze(-1), old, new), state)
+            held = done.unsqueeze(-1)
+            stepped = stepped.apply(lambda new, old, held=held: torch.where(held, old, new), state)
         state = stepped
         if stop_when_done and bool(done.all()):
             break

@@ -110,7 +110,9 @@ def long_runs(
             before = r.state["pose"][index]
             turned, took = env.turn_at_run_end(_as_td(r), flipped)
             r.state = {key: turned.get(key) for key in r.state}
-            log.append({"step": r.step_count, "tests": index, "steps": took, "start": before, "end": r.state["pose"][index]})
+            log.append(
+                {"step": r.step_count, "tests": index, "steps": took, "start": before, "end": r.state["pose"][index]}
+            )
         current["direction"] = r.state["direction"].clone()
         current["count"] = r.ep_count.clone()
         if altitude is not None:

@@ -23,15 +23,25 @@ def zero_action(obs: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def mean_returns(policy, starts: int, seed: int = 0, **env_kwargs) -> dict[str, float]:
-    """Mean episode returns of a deterministic ``policy(obs) -> action`` over ``starts`` episodes:
-    of ``"reward"`` (the env's reward mode) and of the per-DoF continuous rewards ``"sway"``, ``"yaw"`` (6.4.2)."""
+def episode_returns(policy, starts: int, seed: int = 0, **env_kwargs) -> dict[str, torch.Tensor]:
+    """Per-episode results ``[starts]`` of a deterministic ``policy(obs) -> action`` from ``starts`` starts (one
+    batch): the returns of ``"reward"`` (the env's reward mode) and of the per-DoF continuous rewards ``"sway"``,
+    ``"yaw"`` (6.4.2), and ``"lost_at"``, the step at which the cable was lost (-1: never)."""
     env = CableTrackingEnv(batch_size=(starts,), seed=seed, **env_kwargs)
     td = env.reset()
     total = torch.zeros(starts, 3, dtype=torch.float64)
     alive = torch.ones(starts, dtype=torch.bool)
-    for _ in range(env.max_steps):
+    lost_at = torch.full((starts,), -1)
+    for step in range(env.max_steps):
         td = env.transition(td.set("action", policy(td["observation"])))
         total += torch.cat([td["reward"], td["reward_sway"], td["reward_yaw"]], -1).double() * alive[:, None]
-        alive &= ~td["terminated"][:, 0]
-    return dict(zip(("reward", "sway", "yaw"), total.mean(0).tolist()))
+        lost = td["terminated"][:, 0] & alive
+        lost_at[lost] = step + 1
+        alive &= ~lost
+    return dict(zip(("reward", "sway", "yaw"), total.unbind(-1))) | {"lost_at": lost_at}
+
+
+def mean_returns(policy, starts: int, seed: int = 0, **env_kwargs) -> dict[str, float]:
+    """Mean episode returns of ``episode_returns``: ``"reward"``, ``"sway"``, ``"yaw"``."""
+    r = episode_returns(policy, starts, seed, **env_kwargs)
+    return {k: float(r[k].mean()) for k in ("reward", "sway", "yaw")}

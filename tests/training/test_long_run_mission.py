@@ -98,8 +98,10 @@ def test_the_mission_turns_at_each_cable_end_and_the_learner_never_sees_a_turn()
     assert float((step[jumps] - math.pi).abs().max()) < math.radians(6.0)
     assert float(step[step <= 0.2].max()) <= env.yaw_max_radps * env.dt_s * 1.5
     steps_per_run = runner.step_count / runs  # ~ (L - 2 margin) / surge at the surge speed
-    assert (LENGTH - 2 * MARGIN) / env.surge_mps / env.dt_s <= steps_per_run <= 2 * (LENGTH - 2 * MARGIN) / (
-        env.surge_mps * env.dt_s
+    assert (
+        (LENGTH - 2 * MARGIN) / env.surge_mps / env.dt_s
+        <= steps_per_run
+        <= 2 * (LENGTH - 2 * MARGIN) / (env.surge_mps * env.dt_s)
     )
 
 

@@ -407,7 +407,7 @@ def test_importable_from_the_envs_package():
 
 
 def test_gymnasium_long_run_reset_continues_the_world():
-    """Through gymnasium, an unseeded reset after a completed long run turns the vehicle (the mission) where it stopped."""
+    """Through gymnasium, an unseeded reset after a completed long run turns the vehicle (the mission's turn)."""
     env = gymnasium.make(
         "auv_torchrl/CableTracking-v0", layout=make_layout("straight", length_m=4.0), long_run=True
     ).unwrapped
