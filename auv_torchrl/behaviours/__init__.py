@@ -5,7 +5,8 @@ activation level per DoF, a priority) - ``KeepAltitude``, ``FollowCable`` (the l
 ``Turn180``, ``SearchCable``, ``MoveToPoint``; the ``Coordinator`` fuses the enabled ones into one
 set-point vector for the vehicle level (``auv_torchrl.auv``: velocity PIDs, pseudo-inverse
 allocation). Mission level: a ``PetriNet`` whose places are tasks (sets of enabled behaviours) and
-whose transitions fire on events; ``run_mission`` runs it for N vehicles at once. Perception is an
+whose transitions fire on events; ``run_mission`` runs it for N vehicles at once; ``long_run_mission`` and
+``CableEndTurn`` are the learning long runs of 6.4.5 (the turn between two runs of the learner). Perception is an
 injected callable (``perception``), by default the geometric camera of the cable env
 (``VisionPerception``: the vision system of 5.4).
 

@@ -15,6 +15,8 @@ enabled by the new marking are reset where they were just enabled; responses -> 
 
 :func:`cable_mission` builds the Ictineu's cable inspection (6.4.5): approach the cable's expected
 start, search for it, follow it to its far end, turn 180 degrees, follow it back, stop.
+:func:`long_run_mission` is the learning long runs' endless follow -> turn -> follow back -> turn
+(6.4.5; ``between_runs.CableEndTurn`` runs its turns between the learner's runs).
 """
 
 from __future__ import annotations
