@@ -97,6 +97,8 @@ class Args:
     """highest altitude (the thesis flies at 0.8 m, and 1.2 m in 6.4.6)"""
     chicane_episodes: int = 50
     """vision episodes (150 steps) per chicane and radius under the proportional controller (the loss rate)"""
+    threads: int = 1
+    """torch intra-op threads (OpenCV runs one; on a loaded machine more threads lower both rates)"""
 
 
 QUICK = dict(
@@ -457,6 +459,7 @@ def report(summary: dict, args: Args) -> str:
 
 def main(args: Args) -> dict:
     args = apply_preset(args, QUICK)
+    torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     out = Path(args.out)
     g = torch.Generator().manual_seed(args.seed)
