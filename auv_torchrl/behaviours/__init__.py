@@ -5,7 +5,8 @@ activation level per DoF, a priority) - ``KeepAltitude``, ``FollowCable`` (the l
 ``Turn180``, ``SearchCable``, ``MoveToPoint``; the ``Coordinator`` fuses the enabled ones into one
 set-point vector for the vehicle level (``auv_torchrl.auv``: velocity PIDs, pseudo-inverse
 allocation). Mission level: a ``PetriNet`` whose places are tasks (sets of enabled behaviours) and
-whose transitions fire on events; ``run_mission`` runs it for N vehicles at once. Perception is an
+whose transitions fire on events; ``run_mission`` runs it for N vehicles at once; ``long_run_mission`` and
+``CableEndTurn`` are the learning long runs of 6.4.5 (the turn between two runs of the learner). Perception is an
 injected callable (``perception``), by default the geometric camera of the cable env
 (``VisionPerception``: the vision system of 5.4).
 
@@ -26,14 +27,18 @@ Example (a straight cable, the proportional reference controller as the follow p
 """
 
 from .base import Behaviour, Response, Stimuli, response, wrap_pi
+from .between_runs import CableEndTurn, select_vehicles
 from .coordinator import Coordinator
 from .library import FollowCable, KeepAltitude, MoveToPoint, SearchCable, Turn180, as_policy
 from .mission import (
     CABLE_MISSION_PLACES,
     CABLE_MISSION_TRANSITIONS,
+    LONG_RUN_PLACES,
+    LONG_RUN_TRANSITIONS,
     Mission,
     MissionLog,
     cable_mission,
+    long_run_mission,
     near,
     run_mission,
 )
@@ -52,6 +57,9 @@ __all__ = [
     "Behaviour",
     "CABLE_MISSION_PLACES",
     "CABLE_MISSION_TRANSITIONS",
+    "CableEndTurn",
+    "LONG_RUN_PLACES",
+    "LONG_RUN_TRANSITIONS",
     "CableMeasurement",
     "CameraPerception",
     "Coordinator",
@@ -73,8 +81,10 @@ __all__ = [
     "VisionPerception",
     "as_policy",
     "cable_mission",
+    "long_run_mission",
     "near",
     "response",
     "run_mission",
+    "select_vehicles",
     "wrap_pi",
 ]
