@@ -41,6 +41,9 @@ bench: $(STAMP)
 	for b in throughput auv_model cable_tracking vision export; do OMP_NUM_THREADS=1 $(PY) benchmarks/$$b.py --out benchmarks/results || exit 1; done
 	OMP_NUM_THREADS=1 $(PY) benchmarks/training.py
 	OMP_NUM_THREADS=1 $(PY) benchmarks/family.py
+	OMP_NUM_THREADS=1 $(PY) benchmarks/scaling.py
+	@# the whole 6.3 experiment (~20 min); MushroomRL's side needs `pip install -e ".[peers]"`, else ours only
+	OMP_NUM_THREADS=1 $(PY) benchmarks/peers.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -8,7 +8,8 @@ The learners are the recipes' (the ones ``benchmarks/training.py`` builds: GPOMD
 on mountain car), compiled, stepped by ``BatchedRunner`` as the recipes step them; N runs are one batch, so
 run-steps/s = N x batched steps/s (a run-step: one transition of one run with its learner update and
 bookkeeping). Each N is a fresh runner (dynamo's caches reset first, so no N falls back to eager), warmed up
-by one uniform block of steps (compilation), then timed over whole blocks, the best of ``--repeats``.
+by one step (compilation), then timed over whole uniform blocks (one block, and at small N ``--repeats`` more
+timings of about ``--target-s``), the fastest kept.
 
 Memory per run, two measures:
 - ``state_bytes_per_run``: bytes of every tensor of the runner's checkpoint state (env state, learners' losses,
@@ -18,9 +19,10 @@ Memory per run, two measures:
   timing, divided by N (includes compiled code and the step's temporaries: meaningful at large N only).
 
 Linearity: the log-log slope of the time per batched step against N over the largest Ns (1: cost linear in
-runs), and at fixed N (``--fixed-runs``) the wall time and episodes done after 1, 2, 4, ... blocks of steps
-(slope 1 in steps: cost linear in episodes of bounded length). Written to ``benchmarks/results/scaling.json``
-and ``benchmarks/results/scaling.png``. One thread; the machine may be shared (compare within one run).
+runs), and at fixed N (``--fixed-runs``, the same runner stepped on) the wall time and episodes done after 1, 2,
+4, ... blocks of steps (slope 1 in steps: cost linear in episodes of bounded length). Written to
+``benchmarks/results/scaling.json`` and ``benchmarks/results/scaling.png``. One thread; the machine may be
+shared (compare within one run).
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ import ast
 import gc
 import importlib.util
 import inspect
-import math
 import os
 import platform
 import sys
@@ -109,51 +110,52 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def measure(case: str, n: int, target_s: float, repeats: int, options: dict) -> dict:
-    """Run-steps/s of a fresh compiled runner at ``n`` runs (best of ``repeats`` timings of whole uniform
-    blocks, about ``target_s`` each), its warm-up (first block, compilation included) and memory per run."""
-    torch._dynamo.reset()
+def measure(case: str, n: int, target_s: float, repeats: int, options: dict) -> tuple[dict, BatchedRunner]:
+    """Run-steps/s of a fresh compiled runner at ``n`` runs, its warm-up (the first step: compilation and the first
+    block of uniforms) and memory per run; returns the row and the runner. Timings span whole uniform blocks (one
+    draw each): one block first, then, when that took under ``target_s / 2``, ``repeats`` timings of about
+    ``target_s``; the fastest rate is kept."""
+    torch._dynamo.reset()  # no cache entries from earlier runners: every N compiles (no eager fallback)
     gc.collect()
     rss0 = rss_bytes()
     runner = build_runner(case, n, options)
     block = runner.block
     t0 = time.perf_counter()
-    runner.run(until_step=block)
+    runner.run(until_step=1)
     warm = time.perf_counter() - t0
+    timings = []  # (batched steps, seconds)
     t0 = time.perf_counter()
-    runner.run(until_step=2 * block)
-    per_block = time.perf_counter() - t0
-    blocks = max(1, min(16, round(target_s / max(per_block, 1e-9))))
-    best = per_block if blocks == 1 else math.inf
-    for _ in range(repeats):
-        start, t0 = runner.step_count, time.perf_counter()
-        runner.run(until_step=start + blocks * block)
-        best = min(best, time.perf_counter() - t0)
-    if runner.step_count != (2 + repeats * blocks) * block:
+    runner.run(until_step=1 + block)
+    timings.append((block, time.perf_counter() - t0))
+    if timings[0][1] < target_s / 2:
+        blocks = max(1, min(16, round(target_s / timings[0][1])))
+        for _ in range(repeats):
+            start, t0 = runner.step_count, time.perf_counter()
+            runner.run(until_step=start + blocks * block)
+            timings.append((blocks * block, time.perf_counter() - t0))
+    if runner.step_count != 1 + sum(k for k, _ in timings):
         raise RuntimeError(f"{case} at N = {n}: the runs ended before the timing did (raise the episodes)")
+    steps, best = max(timings, key=lambda t: t[0] / t[1])
     state = runner._state()
     curves = tensor_bytes(state.pop("curves"))
     state_b = tensor_bytes(state)
     rss = rss_bytes() - rss0
-    del runner, state
-    return {
+    row = {
         "runs": n,
-        "run_steps_per_s": n * blocks * block / best,
-        "batched_step_s": best / (blocks * block),
-        "timed_steps": blocks * block,
+        "run_steps_per_s": n * steps / best,
+        "batched_step_s": best / steps,
+        "timed_steps": steps,
         "warm_up_s": warm,
         "state_bytes_per_run": state_b / n,
         "curve_bytes_per_run": curves / n,
         "rss_bytes_per_run": rss / n,
     }
+    return row, runner
 
 
-def linearity_in_steps(case: str, n: int, doublings: int, options: dict) -> dict:
-    """At ``n`` runs, after warm-up: wall time, batched steps and mean episodes done after 1, 2, 4, ... blocks,
-    with the log-log slope of time against steps (1: linear)."""
-    torch._dynamo.reset()
-    runner = build_runner(case, n, options)
-    runner.run(until_step=runner.block)
+def linearity_in_steps(runner: BatchedRunner, doublings: int) -> dict:
+    """Wall time, batched steps and mean episodes done of a compiled, warmed-up ``runner`` after 1, 2, 4, ...
+    uniform blocks more, with the log-log slope of time against steps (1: linear)."""
     start, t0 = runner.step_count, time.perf_counter()
     steps, times, episodes = [], [], []
     for i in range(doublings + 1):
@@ -161,8 +163,10 @@ def linearity_in_steps(case: str, n: int, doublings: int, options: dict) -> dict
         times.append(time.perf_counter() - t0)
         steps.append(runner.step_count - start)
         episodes.append(float(runner.ep_count.double().mean()))
+    if steps[-1] != runner.block * 2**doublings:
+        raise RuntimeError(f"N = {runner.runs}: the runs ended before the linearity check did (raise the episodes)")
     return {
-        "runs": n,
+        "runs": runner.runs,
         "steps": steps,
         "wall_s": times,
         "mean_episodes_done": episodes,
@@ -254,29 +258,32 @@ def main(argv: list[str] | None = None) -> dict:
         f"{'learner/env':22s} {'N':>6s} {'run-steps/s':>12s} {'warm-up s':>10s} {'state B/run':>12s} "
         f"{'curves B/run':>12s} {'RSS B/run':>10s}"
     )
-    if True:
-        for case in args.cases:
-            rows = []
-            for n in sorted(runs):
-                r = measure(case, n, target, repeats, options)
-                rows.append(r)
-                print(
-                    f"{case:22s} {n:6d} {r['run_steps_per_s']:12.0f} {r['warm_up_s']:10.1f} "
-                    f"{r['state_bytes_per_run']:12.0f} {r['curve_bytes_per_run']:12.0f} "
-                    f"{r['rss_bytes_per_run']:10.0f}",
-                    flush=True,
-                )
-            result["scaling"][case] = rows
-            result["slope_time_per_step_vs_runs"][case] = slope_in_runs(rows)
-            lin = linearity_in_steps(case, args.fixed_runs, doublings, options)
-            result["linearity_in_steps"][case] = lin
+    for case in args.cases:
+        rows, lin = [], None
+        for n in sorted(set(runs) | {args.fixed_runs}):
+            r, runner = measure(case, n, target, repeats, options)
+            if n == args.fixed_runs:  # the same compiled runner, stepped on
+                lin = linearity_in_steps(runner, doublings)
+            del runner
+            if n not in runs:
+                continue
+            rows.append(r)
             print(
-                f"{case:22s} time per batched step vs N (largest 3 N): log-log slope "
-                f"{result['slope_time_per_step_vs_runs'][case]}; at N = {args.fixed_runs}: wall vs steps "
-                f"{lin['steps']} slope {lin['slope_time_vs_steps']:.3f}, mean episodes done "
-                f"{[round(e, 1) for e in lin['mean_episodes_done']]}",
+                f"{case:22s} {n:6d} {r['run_steps_per_s']:12.0f} {r['warm_up_s']:10.1f} "
+                f"{r['state_bytes_per_run']:12.0f} {r['curve_bytes_per_run']:12.0f} "
+                f"{r['rss_bytes_per_run']:10.0f}",
                 flush=True,
             )
+        result["scaling"][case] = rows
+        result["slope_time_per_step_vs_runs"][case] = slope_in_runs(rows)
+        result["linearity_in_steps"][case] = lin
+        print(
+            f"{case:22s} time per batched step vs N (largest 3 N): log-log slope "
+            f"{result['slope_time_per_step_vs_runs'][case]}; at N = {args.fixed_runs}: wall vs steps "
+            f"{lin['steps']} slope {lin['slope_time_vs_steps']:.3f}, mean episodes done "
+            f"{[round(e, 1) for e in lin['mean_episodes_done']]}",
+            flush=True,
+        )
     result["wall_s"] = time.perf_counter() - t_start
     result["load_avg_at_end"] = os.getloadavg()
     out = Path(args.out)
