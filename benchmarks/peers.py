@@ -12,8 +12,9 @@ work through the recipe's own code path (a subprocess: imports, LQR references, 
 figures and report). MushroomRL 1.10 (numpy, one run at a time; ``pip install -e ".[peers]"``) runs the same
 numpy cart-pole (``_cartpole_numpy.py``, tested against our env's transitions) with its own ``GPOMDP`` and ``eNAC``
 and ``GaussianPolicy`` over a ``LinearApproximator``, from the recipe's initial K per run; its time per episode
-on a sample of runs x episodes is extrapolated linearly to the whole work (its runs are independent and
-sequential, so its cost is linear in both). Without MushroomRL the script says so and times our side only.
+on a sample of runs x episodes, timed before and again after ours (the load of a shared machine drifts) and
+pooled, is extrapolated linearly to the whole work (its runs are independent and sequential, so its cost is
+linear in both). Without MushroomRL the script says so and times our side only.
 
 Settings and their mismatches (MushroomRL's learners are episodic batch updates, ours online, one update per
 transition):
@@ -154,6 +155,20 @@ def time_mushroom(learner: str, runs: int, episodes: int, fit_episodes: int, arg
     }
 
 
+def bracket(before: dict, after: dict) -> dict:
+    """One learner's MushroomRL sample timed before and after ours, pooled (times, transitions and episodes
+    summed), with each timing's seconds per episode kept."""
+    out = dict(before)
+    episodes = 2 * before["runs"] * before["episodes"]
+    out["wall_s"] = before["wall_s"] + after["wall_s"]
+    out["transitions"] = before["transitions"] + after["transitions"]
+    out["steps_per_s"] = out["transitions"] / out["wall_s"]
+    out["s_per_episode"] = out["wall_s"] / episodes
+    out["mean_episode_length"] = out["transitions"] / episodes
+    out["s_per_episode_before_after"] = [before["s_per_episode"], after["s_per_episode"]]
+    return out
+
+
 class _Counter:
     """Core ``callback_step``: counts transitions and sums each episode's undiscounted return."""
 
@@ -217,7 +232,9 @@ def table(ours: dict | None, peer: dict | None, cmp: dict) -> str:
         )
         g = peer["gpomdp"]
         rows.append(
-            f"  MushroomRL: measured on {g['runs']} run(s) x {g['episodes']} episodes per learner (mean episode "
+            f"  MushroomRL: measured on {g['runs']} run(s) x {g['episodes']} episodes per learner"
+            + (" before and after ours" if "s_per_episode_before_after" in g else "")
+            + " (mean episode "
             + ", ".join(f"{peer[k]['mean_episode_length']:.0f}" for k in LEARNERS)
             + f" steps), extrapolated linearly to {FULL_RUNS} x {FULL_EPISODES}"
         )
@@ -291,10 +308,10 @@ def main(argv: list[str] | None = None) -> dict:
             f"{FULL_RUNS} x {FULL_EPISODES}",
             flush=True,
         )
-        peer = {
+        sample = lambda: {
             k: time_mushroom(k, m_runs, m_eps, fit, rargs, args.seed) for k, fit in zip(LEARNERS, args.fit_episodes)
         }
-    result["mushroom_rl"] = {"version": version, "learners": peer}
+        peer = sample()
 
     ours = None
     if not args.skip_ours:
@@ -305,6 +322,10 @@ def main(argv: list[str] | None = None) -> dict:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(args.ours_out) if args.ours_out else Path(tmp)
             ours = time_ours(args.ours_runs, o_eps, args.preset, shlex.split(args.recipe_args), out)
+        if peer is not None:  # the sample again: the machine's load may have changed while ours ran
+            print("MushroomRL: the same sample again", flush=True)
+            peer = {k: bracket(v, w) for (k, v), w in zip(peer.items(), sample().values())}
+    result["mushroom_rl"] = {"version": version, "learners": peer}
     result["auv_torchrl"] = ours
     result["comparison"] = compare(ours, peer)
     result["load_avg_at_end"] = os.getloadavg()

@@ -55,6 +55,20 @@ def test_compare_scales_ours_in_episodes_only_at_the_full_runs():
     assert cmp["ours_total_s"] is None and "speedup_total" not in cmp
 
 
+def test_bracket_pools_the_samples_before_and_after_ours():
+    row = lambda wall, steps: {
+        "runs": 2,
+        "episodes": 10,
+        "wall_s": wall,
+        "transitions": steps,
+        "s_per_episode": wall / 20,
+    }
+    pooled = peers.bracket(row(2.0, 4000), row(6.0, 3000))
+    assert pooled["s_per_episode"] == pytest.approx(8.0 / 40) == (0.1 + 0.3) / 2
+    assert pooled["s_per_episode_before_after"] == [0.1, 0.3]
+    assert pooled["steps_per_s"] == pytest.approx(7000 / 8.0) and pooled["mean_episode_length"] == 175
+
+
 def test_peers_end_to_end_without_mushroom(tmp_path):
     # MushroomRL hidden (an import of it fails): the script says so and still times the recipe
     code = (
