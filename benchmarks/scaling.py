@@ -204,14 +204,15 @@ def plot(path: Path, result: dict) -> None:
         )
         for a, (x, y) in ((ax[0], (n, [r["run_steps_per_s"] for r in rows])), (ax[2], (lin["steps"], lin["wall_s"]))):
             a.loglog(x, y[0] * np.asarray(x, dtype=float) / x[0], ":", color=c, lw=0.8)  # linear from the first point
-    curve = next(iter(result["scaling"].values()))[0]["curve_bytes_per_run"]
-    ax[1].axhline(curve, color="k", ls=":", label=f"curve table ({curve / 1024:.0f} KiB)")
+        curve = rows[0]["curve_bytes_per_run"]
+        ax[1].axhline(curve, color=c, ls=":", lw=0.8, label=f"{case}: curve table ({curve / 1024:.0f} KiB)")
     ax[0].set(
         xlabel="runs N (one batch)", ylabel="run-steps / s", title="throughput (compiled, one thread; dotted: linear)"
     )
     ax[1].set(xlabel="runs N", ylabel="bytes per run", title="memory per run")
     n_fixed = next(iter(result["linearity_in_steps"].values()))["runs"]
     ax[2].set(xlabel="batched steps", ylabel="wall s", title=f"cost vs steps at N = {n_fixed} (dotted: linear)")
+    ax[2].xaxis.set_minor_formatter(plt.NullFormatter())
     for a in ax:
         a.grid(True, which="both", alpha=0.3)
         a.legend(fontsize=7)
