@@ -22,6 +22,11 @@ One batched step (``BatchedRunner._transition``), on TensorDicts:
    ``p -= lr g`` inside the graph (``Optimizer.step`` always breaks a graph);
 4. per-episode metrics are accumulated and recorded where ``done``; ended episodes restart from
    ``env.start_states(u)`` drawn every step (used only where ``done``), so the step has no host sync.
+
+``fuse=K`` runs K such steps per call (``BatchedRunner._steps``, one compiled graph for the K steps unrolled),
+so the per-call cost (Python, guards, the compiled wrapper) is paid once per K steps; the numbers are the
+one-step path's (eager: bit for bit). Everything the host does between calls (the run check, logging,
+checkpoints, ``loss.maintain()``) then happens at chunk boundaries.
 """
 
 from __future__ import annotations
@@ -148,6 +153,16 @@ class BatchedRunner:
         compile: ``torch.compile`` the batched step (one graph, run with inductor's C++ wrapper). Eager
             mode is batch-invariant (tested); compiled kernels vectorise over the batch and round
             differently, so a compiled run r matches run r of another batch size only statistically.
+        fuse: batched steps per call of the step function (one compiled graph of ``fuse`` steps; ``block``
+            must be a multiple). The same numbers as ``fuse=1`` (eager: bit for bit; compiled: within
+            rounding); the host's periodic work of ``run`` (run check, log, checkpoint, ``maintain``) happens
+            at the first chunk boundary at or past each multiple of its period, so at the same steps as
+            ``fuse=1`` when ``fuse`` divides the period. Compile time grows with ``fuse`` (the steps are
+            unrolled). A ``run(callback=...)`` needs ``fuse=1``.
+
+    A loss with ``maintain()`` and an integer ``maintain_every`` (e.g. a periodic refactorisation of a
+    Sherman-Morrison inverse) gets ``loss.maintain()`` called eagerly, outside the compiled step, after each
+    multiple of ``maintain_every`` batched steps (the first chunk boundary at or past it).
     """
 
     def __init__(
@@ -164,10 +179,15 @@ class BatchedRunner:
         block: int = 256,
         compile: bool = False,
         action_keys: list[NestedKey] | None = None,
+        fuse: int = 1,
     ):
-        for name, v in (("runs", runs), ("episodes", episodes), ("envs", envs), ("block", block)):
+        if isinstance(fuse, bool) or not isinstance(fuse, int):
+            raise TypeError(f"fuse: expected an int, got {type(fuse).__name__}")
+        for name, v in (("runs", runs), ("episodes", episodes), ("envs", envs), ("block", block), ("fuse", fuse)):
             if int(v) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {v}")
+        if block % fuse:
+            raise ValueError(f"fuse: must divide block ({block}) so that no chunk spans two uniform blocks, got {fuse}")
         self.learners = [learners] if isinstance(learners, Learner) else list(learners)
         if not self.learners or not all(isinstance(L, Learner) for L in self.learners):
             raise TypeError("learners: expected a Learner or a list of them")
@@ -189,7 +209,7 @@ class BatchedRunner:
         # long runs (6.4.5) continue the world of the ended episode: start_states(u, previous)
         self._continues = "previous" in inspect.signature(env.start_states).parameters
         self.last_step = None
-        self.runs, self.episodes, self.envs, self.block = runs, episodes, envs, block
+        self.runs, self.episodes, self.envs, self.block, self.fuse = runs, episodes, envs, block, fuse
         self.seed, self.first_run = seed, first_run
         self.streams = BatchedStreams((runs, envs), 2 * seed, first=first_run * envs)
         self.batch = torch.Size((runs,) if envs == 1 else (runs, envs))
@@ -216,7 +236,15 @@ class BatchedRunner:
                 for L in self.learners
                 if L.loss is not None
             ]
-            self._transition = torch.compile(self._transition, dynamic=False)
+        self._maintained = []  # the losses with a periodic eager maintain() (maintain_every steps)
+        for L in self.learners:
+            every = getattr(L.loss, "maintain_every", None)
+            if every is None or not callable(getattr(L.loss, "maintain", None)):
+                continue
+            if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+                raise ValueError(f"loss.maintain_every: must be an int >= 1 or None, got {every!r}")
+            self._maintained.append(L.loss)
+        self._run_steps = torch.compile(self._steps, dynamic=False) if compile else self._steps
 
     @property
     def metrics(self) -> dict[str, torch.Tensor]:
@@ -284,15 +312,26 @@ class BatchedRunner:
             setattr(self, k, state[k].clone())
         self._curves = state["curves"].clone()
         self.step_count, self._u, self.wall_s = state["step_count"], state["u"], state["wall_s"]
+        if self.step_count % self.fuse:
+            raise ValueError(
+                f"checkpoint {path}: stopped at step {self.step_count}, not a multiple of fuse={self.fuse}; resume "
+                f"it with a fuse that divides {self.step_count}"
+            )
 
     def _step(self) -> None:
-        """One transition of every env. Every env draws its action and a candidate start state each step
+        """``fuse`` transitions of every env. Every env draws its action and a candidate start state each step
         (used only if its episode ends), so the step needs no host sync and each stream stays per-run."""
         k = self.step_count % self.block
         if k == 0:
             self._u = self.streams.uniform(self.block, self.n_uniforms + self.env.start_uniforms)
-        self._transition(self._u[:, :, k].reshape(*self.batch, -1))
-        self.step_count += 1
+        self._run_steps(self._u[:, :, k : k + self.fuse])
+        self.step_count += self.fuse
+
+    def _steps(self, u: torch.Tensor) -> None:
+        """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]`` (compiled: one
+        graph, the loop unrolled)."""
+        for j in range(u.shape[2]):
+            self._transition(u[:, :, j].reshape(*self.batch, -1))
 
     def _update(self, learner: Learner, td: TensorDict, active: torch.Tensor, lrs) -> None:
         params = learner.loss.online_parameters()
@@ -383,6 +422,10 @@ class BatchedRunner:
             logger.log_scalar(name, value, step=self.step_count)
         return self.step_count, time.perf_counter()
 
+    def _passed(self, before: int, every: int) -> bool:
+        """Whether the last call's steps ``before + 1 .. step_count`` include a multiple of ``every``."""
+        return self.step_count // every > before // every
+
     def run(
         self,
         *,
@@ -401,14 +444,24 @@ class BatchedRunner:
         batched steps and at the end; ``resume`` continues from an existing checkpoint, bit for bit.
         Whether runs remain is checked every ``check_every`` steps (idle runs neither learn
         nor record, so the extra steps change nothing). ``callback(runner)`` runs after every step (eager:
-        ``runner.last_step`` is its TensorDict; it may change ``runner.state``, e.g. the altitude of 6.4.6).
+        ``runner.last_step`` is its TensorDict; it may change ``runner.state``, e.g. the altitude of 6.4.6); it
+        needs ``fuse=1``. With ``fuse=K`` the run check, log, checkpoint and ``maintain`` happen at the first
+        chunk boundary at or past each multiple of their period, and ``until_step`` must be a multiple of K.
 
         ``logger``: any ``torchrl.record.loggers.Logger`` (``CSVLogger``, ``TensorboardLogger``, ...); at the
         first run check at least ``log_every`` steps after the previous log, and at the end, it gets
         ``log_scalars``' values with the batched step as x. Logging reads the host only at those checks, so
         the compiled step is untouched and the curves are the same with or without a logger."""
-        if int(log_every) < 1:
-            raise ValueError(f"log_every: must be >= 1, got {log_every}")
+        for name, v in (("log_every", log_every), ("check_every", check_every), ("checkpoint_every", checkpoint_every)):
+            if int(v) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {v}")
+        if callback is not None and self.fuse != 1:
+            raise ValueError(
+                f"callback: runs after every batched step, so it needs fuse=1 (this runner fuses {self.fuse} steps "
+                f"per call)"
+            )
+        if until_step is not None and until_step % self.fuse:
+            raise ValueError(f"until_step: must be a multiple of fuse={self.fuse}, got {until_step}")
         if logger is not None and not callable(getattr(logger, "log_scalar", None)):
             raise TypeError(f"logger: expected a torchrl.record.loggers.Logger, got {type(logger).__name__}")
         if resume and checkpoint is not None and Path(checkpoint).exists():
@@ -432,15 +485,19 @@ class BatchedRunner:
         try:
             with wrapper:  # compiled kernels called from C++ (see compile above)
                 while remaining and (until_step is None or self.step_count < until_step):
+                    before = self.step_count
                     self._step()
                     if callback is not None:
                         callback(self)
-                    if self.step_count % check_every == 0:
+                    for loss in self._maintained:
+                        if self._passed(before, loss.maintain_every):
+                            loss.maintain()
+                    if self._passed(before, check_every):
                         remaining = bool((self.ep_count < self.episodes).any())
                         bar.update(int(self.ep_count.sum()) - bar.n)
                         if logger is not None and self.step_count - logged[0] >= log_every:
                             logged = self._log(logger, logged)
-                    if checkpoint is not None and self.step_count % checkpoint_every == 0:
+                    if checkpoint is not None and self._passed(before, checkpoint_every):
                         self.wall_s = time.perf_counter() - t0
                         self.save(checkpoint)
         finally:
