@@ -382,7 +382,8 @@ class BatchedRunner:
         self._curves[self._metric_index, self._rows, slot] = self.ep_sum
         self.ep_count += keep.sum(1)
         # episodes starting together in one run take consecutive slots in env order
-        self.ep_slot = torch.where(done, self.n_started[:, None] + done.cumsum(1) - 1, self.ep_slot)
+        order = done.cumsum(1) if self.envs > 1 else done.long()  # (a cumsum is an extern call in the graph)
+        self.ep_slot = torch.where(done, self.n_started[:, None] + order - 1, self.ep_slot)
         self.n_started += done.sum(1)
         restart = self.env.start_states(u[..., k:], nxt) if self._continues else self.env.start_states(u[..., k:])
         if not torch.compiler.is_compiling():

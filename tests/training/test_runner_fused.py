@@ -1,0 +1,156 @@
+"""``BatchedRunner(fuse=K)``: K batched steps per call (one compiled graph) give the one-step path's numbers
+(eager bit for bit, compiled within rounding), resume bit for bit, and the periodic eager ``loss.maintain()``."""
+
+import pytest
+import torch
+from torch._dynamo.utils import counters
+
+from auv_torchrl.objectives import GPOMDPLoss
+from auv_torchrl.training.runner import BatchedRunner, Learner
+
+from test_runner import Walk, gpomdp_learner, ql_learner
+
+
+def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None):
+    learner = learner or (gpomdp_learner(runs) if envs == 1 else ql_learner(runs))
+    return BatchedRunner(
+        Walk(), learner, runs=runs, episodes=episodes, seed=5, envs=envs, block=16, compile=compile, fuse=fuse
+    )
+
+
+def _state(r):
+    return [t.clone() for L in r.learners for t in L.loss.parameters()] + [r.ep_count.clone()]
+
+
+def _assert_same(r1, res1, r2, res2, **tol):
+    tol = tol or {"rtol": 0, "atol": 0}
+    torch.testing.assert_close(res1.curves, res2.curves, equal_nan=True, **tol)
+    for a, b in zip(_state(r1), _state(r2)):
+        torch.testing.assert_close(a, b, **tol)
+
+
+@pytest.mark.parametrize("envs", [1, 3])
+@pytest.mark.parametrize("fuse", [2, 4, 16])
+def test_eager_fused_steps_are_the_one_step_path_bit_for_bit(envs, fuse):
+    one, fused = _runner(1, envs=envs), _runner(fuse, envs=envs)
+    res1, resk = one.run(), fused.run()
+    # check_every (64) is a multiple of fuse: the runs are checked at the same steps
+    assert resk.finished and resk.steps == res1.steps
+    _assert_same(one, res1, fused, resk)
+
+
+@pytest.mark.parametrize("envs", [1, 3])
+def test_compiled_fused_steps_are_one_graph_and_give_the_one_step_numbers(envs):
+    one, fused = _runner(1, envs=envs), _runner(4, envs=envs, compile=True)
+    counters.clear()
+    res1, resk = one.run(), fused.run()
+    assert counters["stats"]["unique_graphs"] == 1  # no recompile across calls, blocks or idle runs
+    assert resk.steps == res1.steps
+    _assert_same(one, res1, fused, resk, rtol=1e-9, atol=1e-12)
+    probe = _runner(4, envs=envs)
+    probe.compiled, probe._lrs = True, [[0.05 if envs == 1 else 0.5]]
+    n = probe.n_uniforms + probe.env.start_uniforms
+    explained = torch._dynamo.explain(probe._steps)(torch.rand(3, envs, 4, n))
+    assert explained.graph_count == 1 and explained.graph_break_count == 0
+
+
+@pytest.mark.parametrize("checkpoint_every", [8, 10])
+def test_fused_interrupted_and_resumed_equals_the_uninterrupted_one_step_run(tmp_path, checkpoint_every):
+    """Checkpoints land on chunk boundaries (the first at or past each multiple of checkpoint_every)."""
+    one = _runner(1, episodes=30)
+    full = one.run()
+    ck = tmp_path / "ck.pt"
+    part = _runner(4, episodes=30).run(checkpoint=ck, until_step=52, checkpoint_every=checkpoint_every)
+    assert not part.finished and part.steps == 52
+    resumed = _runner(4, episodes=30)
+    rest = resumed.run(checkpoint=ck, resume=True, checkpoint_every=checkpoint_every)
+    assert rest.finished and rest.steps == full.steps
+    _assert_same(one, full, resumed, rest)
+    # a checkpoint taken mid-chunk of a larger fuse cannot be resumed by it
+    _runner(1, episodes=30).run(checkpoint=ck, until_step=6)
+    with pytest.raises(ValueError, match="not a multiple of fuse=4"):
+        _runner(4, episodes=30).run(checkpoint=ck, resume=True)
+
+
+def test_fused_arguments_are_checked():
+    with pytest.raises(ValueError, match="fuse: must be >= 1"):
+        _runner(0)
+    with pytest.raises(TypeError, match="fuse: expected an int"):
+        _runner(2.0)
+    with pytest.raises(ValueError, match="fuse: must divide block"):
+        _runner(3)
+    r = _runner(4)
+    with pytest.raises(ValueError, match="callback: .*fuse=1"):
+        r.run(callback=lambda runner: None)
+    with pytest.raises(ValueError, match="until_step: must be a multiple of fuse=4"):
+        r.run(until_step=10)
+    with pytest.raises(ValueError, match="check_every: must be >= 1"):
+        r.run(check_every=0)
+
+
+class Maintained(GPOMDPLoss):
+    """GPOMDP whose gradient is scaled by a buffer that ``maintain`` halves (a new tensor each time, as a
+    refactorised inverse would be): the step must read the new buffer, compiled or not, without recompiling."""
+
+    def __init__(self, actor, every):
+        super().__init__(actor, lmbda=0.9)
+        self.maintain_every = every
+        self.register_buffer("gain", torch.ones((), dtype=torch.float64))
+        self.calls, self.runner = [], None
+
+    def online_gradient(self, tensordict):
+        return [g * self.gain for g in super().online_gradient(tensordict)]
+
+    def maintain(self):
+        self.calls.append(self.runner.step_count)
+        self.gain = self.gain * 0.5
+
+
+def _maintained(fuse, every, compile=False, runs=3):
+    learner = gpomdp_learner(runs)
+    loss = Maintained(learner.actor, every)
+    r = BatchedRunner(
+        Walk(),
+        Learner(learner.actor, loss, torch.optim.SGD(learner.actor.parameters(), lr=0.05)),
+        runs=runs,
+        episodes=1000,
+        seed=5,
+        block=16,
+        compile=compile,
+        fuse=fuse,
+    )
+    loss.runner = r
+    return r, loss
+
+
+def test_maintain_runs_every_maintain_every_steps_at_chunk_boundaries():
+    r, loss = _maintained(1, 5)
+    r.run(until_step=40)
+    assert loss.calls == [5, 10, 15, 20, 25, 30, 35, 40]
+    # fuse 4: the first chunk boundary at or past each multiple of 6 (6 12 18 24 30 36)
+    r, loss = _maintained(4, 6)
+    r.run(until_step=40)
+    assert loss.calls == [8, 12, 20, 24, 32, 36]
+
+
+def test_maintain_acts_between_compiled_steps_as_between_eager_ones():
+    eager, eager_loss = _maintained(1, 8)
+    eager.run(until_step=64)
+    counters.clear()
+    compiled, compiled_loss = _maintained(4, 8, compile=True)
+    compiled.run(until_step=64)
+    assert counters["stats"]["unique_graphs"] == 1
+    assert compiled_loss.calls == eager_loss.calls == [8, 16, 24, 32, 40, 48, 56, 64]
+    assert float(compiled_loss.gain) == 0.5**8
+    K_eager, K_compiled = eager.learners[0].actor.policy.mean.K, compiled.learners[0].actor.policy.mean.K
+    torch.testing.assert_close(K_compiled, K_eager, rtol=1e-9, atol=1e-12)
+    plain, _ = _maintained(1, 10**6)  # never maintained: the halved gradients do change K
+    plain.run(until_step=64)
+    assert not torch.allclose(plain.learners[0].actor.policy.mean.K, K_eager, rtol=1e-6, atol=1e-9)
+
+
+def test_maintain_every_is_checked():
+    learner = gpomdp_learner(2)
+    loss = Maintained(learner.actor, 0)
+    with pytest.raises(ValueError, match="maintain_every"):
+        BatchedRunner(Walk(), Learner(learner.actor, loss, learner.optimizer), runs=2, episodes=3)
