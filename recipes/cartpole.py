@@ -186,7 +186,14 @@ def main(args: Args) -> dict:
     for name, (loss, alpha) in losses.items():
         learner = Learner(loss.actor_network, loss, torch.optim.SGD(loss.actor_network.parameters(), lr=alpha))
         runner = BatchedRunner(
-            env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile
+            env,
+            learner,
+            runs=args.runs,
+            episodes=args.episodes,
+            seed=args.seed,
+            metrics="return",
+            compile=args.compile,
+            fuse=8 if name == "gpomdp" else 1,  # 8 steps per compiled call (benchmarks/training.py: compile vs K)
         )
         res = runner.run(
             checkpoint=out / "checkpoints" / f"{name}.pt",
