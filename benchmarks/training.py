@@ -1,20 +1,24 @@
-"""Training throughput of the batched online learners, and the wall time of the recipes.
+"""Training throughput of the batched online learners on the path the recipes take, compile time apart.
 
-    python benchmarks/training.py                    # run-steps/s at N = 1, 10, 100, 1000 runs
-    python benchmarks/training.py --runs 100 --compile --cpp-wrapper --cases gpomdp/cartpole nac/cartpole
-                                                     # eager vs torch.compile'd (also with inductor's C++
-                                                     # wrapper, as recipes/cartpole.py runs), and the
+    python benchmarks/training.py                    # eager and compiled run-steps/s at N = 1, 10, 100, 1000
+    python benchmarks/training.py --runs 100 --cases gpomdp/cartpole nac/cartpole --fuse 1 8
+                                                     # compiled, one step vs 8 fused steps per call, and the
                                                      # expected wall time of the cart-pole full preset
+    python benchmarks/training.py --cold ...         # compile without inductor's caches (a fresh machine)
     python benchmarks/training.py --recipes          # also time each recipe's full preset (long)
     python benchmarks/training.py --from-results     # also read the stepping times of finished full runs
                                                      # from results/*/checkpoints (no rerun)
 
-A run-step is one transition of one run (act, env step, learner update, episode bookkeeping), timed
-on the path the recipes take: ``BatchedRunner`` driving ``GPOMDPLoss`` / ``NACLoss`` / ``QLearningLoss``
-around ``PolicyActor`` s with ``SGD(lr=alpha)``;
-N runs step together as one batch, so run-steps/s = N x batched steps/s. Printed as a table and
-written to ``benchmarks/results/training.json``. One thread (``OMP_NUM_THREADS=1``); the machine
-may be shared, so the best of ``--repeats`` timings is kept.
+A run-step is one transition of one run (act, env step, learner update, episode bookkeeping), timed on the
+path the recipes take: the learners, envs and runner settings of the recipes' default (library) preset
+(``_runner``), stepped by ``BatchedRunner.run`` with a checkpoint file and the recipes' checkpoint period;
+compiled means ``torch.compile`` with inductor's C++ wrapper, as ``run`` always does. ``fuse`` is the runner's
+steps per compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``). N runs step together as one
+batch, so run-steps/s = N x batched steps/s; Q-learning runs at its recipe's shape (10 runs x 1000 envs
+feeding each run's table) and counts env transitions. The compile time (the first call) is measured and
+reported apart from the rate; the rate is the best of ``--repeats`` timings (wall clock; the CPU-time rate
+is recorded too: the machine may be shared). Printed as a table and written to
+``benchmarks/results/training.json``. One thread (``OMP_NUM_THREADS=1``).
 """
 
 from __future__ import annotations
@@ -24,11 +28,14 @@ import math
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import torch
+from torch._dynamo.utils import counters
 
+from auv_torchrl.envs import references
 from auv_torchrl.envs.cartpole import CartPoleEnv
 from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
 from auv_torchrl.io import write_json
@@ -43,80 +50,114 @@ CARTPOLE_EPISODES = 2000
 # batched steps of the cart-pole recipe's full preset per learner: 2000 episodes of up to 200 steps
 # (the last full runs took 400000 (GPOMDP) and 394304 (NAC): some run always balances to the cap)
 CARTPOLE_STEPS = CARTPOLE_EPISODES * 200
+# fused steps per compiled call that the recipes pass (recipes/cartpole.py, recipes/mountain_car.py)
+RECIPE_FUSE = {"gpomdp/mountain_car": 16, "gpomdp/cartpole": 8, "nac/cartpole": 1, "qlearning/mountain_car": 1}
+QL_RUNS, QL_ENVS = 10, 1000  # recipes/mountain_car.py's QL: 10 runs, each with 1000 envs feeding its table
+CHECKPOINT_EVERY = 50_000
 
 
 def _learner(actor, loss, alpha: float) -> Learner:
     return Learner(actor, loss, torch.optim.SGD(loss.online_parameters(), lr=alpha))
 
 
-def _runner(case: str, n: int, compile: bool) -> BatchedRunner:
-    """The recipes' learners (recipes/mountain_car.py, recipes/cartpole.py) at ``n`` runs."""
-    streams = init_streams(n, 0)
-    if case == "gpomdp/mountain_car":
-        actor = PolicyActor(SoftmaxHead(ANN(2, 10, 3, batch_shape=(n,), streams=streams)))
+def _runner(case: str, n: int, compile: bool, fuse: int = 1) -> BatchedRunner:
+    """The recipes' learners at their default (library) preset (recipes/mountain_car.py, recipes/cartpole.py)
+    at ``n`` runs (Q-learning: its recipe's 10 runs x 1000 envs whatever ``n``)."""
+    if case == "gpomdp/mountain_car":  # baseline -1, scaled inputs, alpha 0.01
+        actor = PolicyActor(SoftmaxHead(ANN(2, 10, 3, batch_shape=(n,), streams=init_streams(n, 0))))
         return BatchedRunner(
-            MountainCarEnv(),
-            _learner(actor, GPOMDPLoss(actor, lmbda=0.98), 0.1),
+            MountainCarEnv(max_steps=200, observation="scaled"),
+            _learner(actor, GPOMDPLoss(actor, lmbda=0.98, baseline=-1.0), 0.01),
             runs=n,
-            episodes=10_000,
+            episodes=50_000,
+            metrics="steps",
             compile=compile,
+            fuse=fuse,
         )
     if case == "qlearning/mountain_car":
-        ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), batch_shape=(n,), streams=streams)
+        ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), 3, 0.3, 0.95, 0.5, batch_shape=(QL_RUNS,))
+        ql.reset(init_streams(QL_RUNS, 0))
         return BatchedRunner(
             MountainCarEnv(),
             _learner(QLearningActor(ql), QLearningLoss(ql), ql.alpha),
-            runs=n,
-            episodes=10_000,
+            runs=QL_RUNS,
+            envs=QL_ENVS,
+            episodes=1_000_000,
+            metrics="steps",
+            block=128,
             compile=compile,
+            fuse=fuse,
         )
-    actor = PolicyActor(LinearGaussian(4, 1, batch_shape=(n,), streams=streams))
+    env = CartPoleEnv(max_steps=200)
+    actor = PolicyActor(LinearGaussian(4, 1, sigma2=0.1, batch_shape=(n,)))
+    k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
+    with torch.no_grad():  # the library preset's stabilising start law K = c K*, c ~ U(0.4, 2.0)
+        actor.policy.mean.K.copy_(k_lqr * (0.4 + 1.6 * init_streams(n, 0).uniform(1, 1)))
     loss = (
         GPOMDPLoss(actor, lmbda=0.9)
         if case == "gpomdp/cartpole"
-        else NACLoss(actor, QuadraticFeatures(4), lmbda=0.8, gamma=0.95, beta=0.9, epsilon=math.pi / 180, solver="lu")
+        else NACLoss(  # gamma 0.995 and the KL trust region of the library preset, LU solve
+            actor,
+            QuadraticFeatures(4),
+            lmbda=0.8,
+            gamma=0.995,
+            beta=0.9,
+            epsilon=math.pi / 180,
+            solver="lu",
+            max_kl=1e-5,
+            fisher_rate=1e-3,
+            step_size=0.01,
+        )
     )
-    # the recipe's 2000 episodes (size of the [runs, episodes] curve table the step writes into)
     return BatchedRunner(
-        CartPoleEnv(),
+        env,
         _learner(actor, loss, 0.01),
         runs=n,
         episodes=CARTPOLE_EPISODES,
         metrics="return",
         compile=compile,
+        fuse=fuse,
     )
 
 
-MODES = {"eager": (False, False), "compiled": (True, False), "compiled+cpp": (True, True)}
-
-
-def throughput(case: str, n: int, steps: int, repeats: int, mode: str = "eager") -> tuple[float, float]:
-    """Best run-steps per second over ``repeats`` timings of ``steps`` batched steps, and the warm-up
-    (first ``block`` steps, compilation included) in seconds. ``mode``: a key of ``MODES``
-    (compiled+cpp: inductor's C++ wrapper calls the compiled kernels)."""
-    compile, cpp_wrapper = MODES[mode]
-    runner = _runner(case, n, compile)
-    with torch._inductor.config.patch(cpp_wrapper=cpp_wrapper):
+def throughput(case: str, n: int, steps: int, repeats: int, compile: bool, fuse: int = 1) -> dict:
+    """Time ``BatchedRunner.run`` as a recipe calls it (checkpoint file, the recipes' period): the first call
+    (compilation included: ``compile_s``), then the best of ``repeats`` timings of ``steps`` batched steps
+    (``run_steps_per_s``, wall clock; ``cpu_run_steps_per_s`` from this process's CPU time), and the graphs
+    compiled (1 unless something recompiles)."""
+    runner = _runner(case, n, compile, fuse)
+    per_step = runner.runs * runner.envs
+    steps = max(runner.block, steps // runner.block * runner.block)
+    graphs = counters["stats"]["unique_graphs"]
+    with tempfile.TemporaryDirectory() as tmp:
+        kw = dict(checkpoint=Path(tmp) / "ck.pt", checkpoint_every=CHECKPOINT_EVERY)
         t0 = time.perf_counter()
-        runner.run(until_step=runner.block)
-        warm = time.perf_counter() - t0
-        best = math.inf
+        runner.run(until_step=fuse, **kw)
+        compile_s = time.perf_counter() - t0
+        runner.run(until_step=runner.block, **kw)  # the rest of the first uniform block: warm
+        best, best_cpu = math.inf, math.inf
         for _ in range(repeats):
-            start, t0 = runner.step_count, time.perf_counter()
-            runner.run(until_step=start + steps)
-            best = min(best, time.perf_counter() - t0)
-    return n * steps / best, warm
+            start, t0, c0 = runner.step_count, time.perf_counter(), time.process_time()
+            runner.run(until_step=start + steps, **kw)
+            best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
+    return {
+        "run_steps_per_s": per_step * steps / best,
+        "cpu_run_steps_per_s": per_step * steps / best_cpu,
+        "compile_s": compile_s,
+        "graphs": counters["stats"]["unique_graphs"] - graphs,
+    }
 
 
 def cartpole_wall_estimate(rows: list[dict]) -> dict[str, float]:
-    """Expected stepping time of the cart-pole recipe's full preset (100 runs, both learners) per mode,
-    from the measured N = 100 rates: CARTPOLE_STEPS / batched steps per second + warm-up, summed."""
+    """Expected stepping time of the cart-pole recipe's full preset (100 runs, both learners) per compiled
+    ``fuse`` setting, from the N = 100 timings: compile time + CARTPOLE_STEPS / batched steps per second,
+    summed over the two learners."""
     out = {}
-    for mode in MODES:
-        got = {r["case"]: r for r in rows if r["mode"] == mode and 100 in r["run_steps_per_s"]}
+    for fuse in {r["fuse"] for r in rows if r["mode"] == "compiled"}:
+        got = {r["case"]: r["n"][100] for r in rows if r["mode"] == "compiled" and r["fuse"] == fuse and 100 in r["n"]}
         if {"gpomdp/cartpole", "nac/cartpole"} <= set(got):
-            out[mode] = sum(
-                CARTPOLE_STEPS * 100 / got[c]["run_steps_per_s"][100] + got[c]["warm_up_s"][100]
+            out[str(fuse)] = sum(
+                CARTPOLE_STEPS * 100 / got[c]["run_steps_per_s"] + got[c]["compile_s"]
                 for c in ("gpomdp/cartpole", "nac/cartpole")
             )
     return out
@@ -147,17 +188,24 @@ def finished_runs(results: Path) -> dict:
     return out
 
 
+def _fuses(values: list[str], case: str) -> list[int]:
+    return sorted({RECIPE_FUSE[case] if v == "recipe" else int(v) for v in values})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, nargs="+", default=[1, 10, 100, 1000])
-    ap.add_argument("--steps", type=int, default=512, help="batched steps per timing")
+    ap.add_argument("--steps", type=int, default=512, help="batched steps per timing (whole uniform blocks)")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--compile", action="store_true", help="also time the torch.compile'd transition")
+    ap.add_argument("--compile", action="store_true", help="also time the compiled step (C++ wrapper), as the recipes")
+    ap.add_argument("--no-eager", action="store_true", help="skip the eager rows")
     ap.add_argument(
-        "--cpp-wrapper",
-        action="store_true",
-        help="also time it compiled with inductor's C++ wrapper (as the cart-pole and 6.2 recipes)",
+        "--fuse",
+        nargs="+",
+        default=["recipe"],
+        help="compiled: batched steps per call to time ('recipe': each recipe's own, RECIPE_FUSE)",
     )
+    ap.add_argument("--cold", action="store_true", help="compile without inductor's caches (as on a fresh machine)")
     ap.add_argument("--cases", nargs="+", default=CASES, choices=CASES)
     ap.add_argument("--recipes", action="store_true", help="time each recipe's full preset (tens of minutes)")
     ap.add_argument(
@@ -168,47 +216,48 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "training.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
-    modes = ["eager"] + ["compiled"] * args.compile + ["compiled+cpp"] * args.cpp_wrapper
+    if args.cold:
+        torch._inductor.config.force_disable_caches = True
     rows = []
-    print(
-        f"{'learner/env':24s} {'mode':12s} " + " ".join(f"{'N=' + str(n):>12s}" for n in args.runs) + "   run-steps/s"
-    )
+    print(f"{'learner/env':24s} {'mode':13s} " + " ".join(f"{'N=' + str(n):>22s}" for n in args.runs))
     for case in args.cases:
-        for mode in modes:
-            # QL tables are 81000 cells per run: N = 1000 runs would need gigabytes, so QL stops at 100
+        modes = [] if args.no_eager else [("eager", 1)]
+        modes += [("compiled", k) for k in _fuses(args.fuse, case)] if args.compile else []
+        # QL runs at its recipe's shape (10 runs x 1000 envs) whatever N: timed once
+        sizes = [100] if case.startswith("qlearning") else args.runs
+        for mode, fuse in modes:
             timed = {
-                n: throughput(case, n, max(32, args.steps // (1 + n // 100)), args.repeats, mode)
-                for n in args.runs
-                if not (case.startswith("qlearning") and n > 100)
+                n: throughput(case, n, max(32, args.steps // (1 + n // 100)), args.repeats, mode == "compiled", fuse)
+                for n in sizes
             }
-            rates = {n: r for n, (r, _) in timed.items()}
-            rows.append(
-                {
-                    "case": case,
-                    "mode": mode,
-                    "compiled": mode != "eager",
-                    "run_steps_per_s": rates,
-                    "warm_up_s": {n: w for n, (_, w) in timed.items()},
-                }
-            )
-            print(
-                f"{case:24s} {mode:12s} "
-                + " ".join(f"{rates[n]:12.0f}" if n in rates else f"{'-':>12s}" for n in args.runs),
-                flush=True,
-            )
+            rows.append({"case": case, "mode": mode, "fuse": fuse, "n": timed})
+            label = f"{mode}" + (f" K={fuse}" if mode == "compiled" else "")
+            cells = {
+                n: f"{t['run_steps_per_s'] / 1e6:.2f}M ({t['cpu_run_steps_per_s'] / 1e6:.2f}M)"
+                + (f" {t['compile_s']:.0f}s" if mode == "compiled" else "")
+                + (f" {t['graphs']}g" if t["graphs"] > 1 else "")
+                for n, t in timed.items()
+            }
+            if case.startswith("qlearning"):
+                line = f"{cells[100]:>22s}   ({QL_RUNS} runs x {QL_ENVS} envs, env-steps/s)"
+            else:
+                line = " ".join(f"{cells[n]:>22s}" for n in args.runs)
+            print(f"{case:24s} {label:13s} {line}", flush=True)
+    print("cells: run-steps/s wall (from CPU time), compile time of the first call; Ng: N graphs compiled")
     result = {
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
+        "cold_compile": args.cold,
         "throughput": rows,
     }
     expected = cartpole_wall_estimate(rows)
     if expected:
         result["cartpole_full_preset_expected_s"] = expected
-        for mode, wall in expected.items():
+        for fuse, wall in expected.items():
             print(
-                f"cart-pole recipe, full preset ({mode}): ~{wall:.0f} s expected "
-                f"({CARTPOLE_STEPS} batched steps per learner at N = 100, plus warm-up)"
+                f"cart-pole recipe, full preset (compiled, fuse {fuse}): ~{wall:.0f} s expected "
+                f"({CARTPOLE_STEPS} batched steps per learner at N = 100, plus compile)"
             )
     if args.recipes:
         result["recipes_wall_s"] = {

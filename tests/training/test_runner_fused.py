@@ -3,12 +3,11 @@
 
 import pytest
 import torch
+from test_runner import Walk, gpomdp_learner, ql_learner
 from torch._dynamo.utils import counters
 
 from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.training.runner import BatchedRunner, Learner
-
-from test_runner import Walk, gpomdp_learner, ql_learner
 
 
 def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None):
