@@ -11,9 +11,10 @@
 
 A run-step is one transition of one run (act, env step, learner update, episode bookkeeping), timed on the
 path the recipes take: the learners, envs and runner settings of the recipes' default (library) preset
-(``_runner``), stepped by ``BatchedRunner.run`` with a checkpoint file and the recipes' checkpoint period;
-compiled means ``torch.compile`` with inductor's C++ wrapper, as ``run`` always does. ``fuse`` is the runner's
-steps per compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``). N runs step together as one
+(``_runner``), stepped by ``BatchedRunner.run`` (without the checkpoint file the recipes write every 5e4-1e5
+steps: each timing's final save would dominate it, QL's streams and curves are ~400 MB); compiled means
+``torch.compile`` with inductor's C++ wrapper, as ``run`` always does. ``fuse`` is the runner's steps per
+compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``). N runs step together as one
 batch, so run-steps/s = N x batched steps/s; Q-learning runs at its recipe's shape (10 runs x 1000 envs
 feeding each run's table) and counts env transitions. The compile time (the first call) is measured and
 reported apart from the rate; the rate is the best of ``--repeats`` timings (wall clock; the CPU-time rate
@@ -28,7 +29,6 @@ import math
 import platform
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -53,7 +53,6 @@ CARTPOLE_STEPS = CARTPOLE_EPISODES * 200
 # fused steps per compiled call that the recipes pass (recipes/cartpole.py, recipes/mountain_car.py)
 RECIPE_FUSE = {"gpomdp/mountain_car": 16, "gpomdp/cartpole": 8, "nac/cartpole": 1, "qlearning/mountain_car": 1}
 QL_RUNS, QL_ENVS = 10, 1000  # recipes/mountain_car.py's QL: 10 runs, each with 1000 envs feeding its table
-CHECKPOINT_EVERY = 50_000
 
 
 def _learner(actor, loss, alpha: float) -> Learner:
@@ -121,25 +120,22 @@ def _runner(case: str, n: int, compile: bool, fuse: int = 1) -> BatchedRunner:
 
 
 def throughput(case: str, n: int, steps: int, repeats: int, compile: bool, fuse: int = 1) -> dict:
-    """Time ``BatchedRunner.run`` as a recipe calls it (checkpoint file, the recipes' period): the first call
-    (compilation included: ``compile_s``), then the best of ``repeats`` timings of ``steps`` batched steps
-    (``run_steps_per_s``, wall clock; ``cpu_run_steps_per_s`` from this process's CPU time), and the graphs
-    compiled (1 unless something recompiles)."""
+    """Time ``BatchedRunner.run``: the first call (compilation included: ``compile_s``), then the best of
+    ``repeats`` timings of ``steps`` batched steps (``run_steps_per_s``, wall clock; ``cpu_run_steps_per_s``
+    from this process's CPU time), and the graphs compiled (1 unless something recompiles)."""
     runner = _runner(case, n, compile, fuse)
     per_step = runner.runs * runner.envs
     steps = max(runner.block, steps // runner.block * runner.block)
     graphs = counters["stats"]["unique_graphs"]
-    with tempfile.TemporaryDirectory() as tmp:
-        kw = dict(checkpoint=Path(tmp) / "ck.pt", checkpoint_every=CHECKPOINT_EVERY)
-        t0 = time.perf_counter()
-        runner.run(until_step=fuse, **kw)
-        compile_s = time.perf_counter() - t0
-        runner.run(until_step=runner.block, **kw)  # the rest of the first uniform block: warm
-        best, best_cpu = math.inf, math.inf
-        for _ in range(repeats):
-            start, t0, c0 = runner.step_count, time.perf_counter(), time.process_time()
-            runner.run(until_step=start + steps, **kw)
-            best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
+    t0 = time.perf_counter()
+    runner.run(until_step=fuse)
+    compile_s = time.perf_counter() - t0
+    runner.run(until_step=runner.block)  # the rest of the first uniform block: warm
+    best, best_cpu = math.inf, math.inf
+    for _ in range(repeats):
+        start, t0, c0 = runner.step_count, time.perf_counter(), time.process_time()
+        runner.run(until_step=start + steps)
+        best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
     return {
         "run_steps_per_s": per_step * steps / best,
         "cpu_run_steps_per_s": per_step * steps / best_cpu,
