@@ -155,7 +155,14 @@ def main(args: Args) -> dict:
         learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
         task = MountainCarEnv(max_steps=200, observation="scaled" if args.scaled_inputs else "raw")
         return BatchedRunner(
-            task, learner, runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="steps", compile=args.compile
+            task,
+            learner,
+            runs=args.runs,
+            episodes=args.episodes,
+            seed=args.seed,
+            metrics="steps",
+            compile=args.compile,
+            fuse=16,  # 16 steps per compiled call (benchmarks/training.py: compile time vs fuse)
         )
 
     # tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run; SGD(alpha) on its sparse gradient
