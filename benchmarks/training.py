@@ -15,11 +15,12 @@ path the recipes take: the learners, envs and runner settings of the recipes' de
 steps: each timing's final save would dominate it, QL's streams and curves are ~400 MB); compiled means
 ``torch.compile`` with inductor's C++ wrapper, as ``run`` always does. ``fuse`` is the runner's steps per
 compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``). N runs step together as one
-batch, so run-steps/s = N x batched steps/s; Q-learning runs at its recipe's shape (10 runs x 1000 envs
-feeding each run's table) and counts env transitions. The compile time (the first call) is measured and
-reported apart from the rate; the rate is the best of ``--repeats`` timings (wall clock; the CPU-time rate
-is recorded too: the machine may be shared). Printed as a table and written to
-``benchmarks/results/training.json``. One thread (``OMP_NUM_THREADS=1``).
+batch, so run-steps/s = N x batched steps/s. Q-learning's table is timed at N runs of one env (N <= 100: its
+tables are 81000 cells per run) and, compiled, at its recipe's shape too (10 runs x 1000 envs feeding each
+run's table; env transitions per second), with the time 10 runs x 1e7 episodes (the thesis's budget) would
+take. The compile time (the first call) is measured and reported apart from the rate; the rate is the best
+of ``--repeats`` timings (wall clock; the CPU-time rate is recorded too: the machine may be shared).
+Printed as a table and written to ``benchmarks/results/training.json``. One thread (``OMP_NUM_THREADS=1``).
 """
 
 from __future__ import annotations
@@ -59,9 +60,9 @@ def _learner(actor, loss, alpha: float) -> Learner:
     return Learner(actor, loss, torch.optim.SGD(loss.online_parameters(), lr=alpha))
 
 
-def _runner(case: str, n: int, compile: bool, fuse: int = 1) -> BatchedRunner:
+def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1) -> BatchedRunner:
     """The recipes' learners at their default (library) preset (recipes/mountain_car.py, recipes/cartpole.py)
-    at ``n`` runs (Q-learning: its recipe's 10 runs x 1000 envs whatever ``n``)."""
+    at ``n`` runs (``envs`` per run: Q-learning only)."""
     if case == "gpomdp/mountain_car":  # baseline -1, scaled inputs, alpha 0.01
         actor = PolicyActor(SoftmaxHead(ANN(2, 10, 3, batch_shape=(n,), streams=init_streams(n, 0))))
         return BatchedRunner(
@@ -74,13 +75,13 @@ def _runner(case: str, n: int, compile: bool, fuse: int = 1) -> BatchedRunner:
             fuse=fuse,
         )
     if case == "qlearning/mountain_car":
-        ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), 3, 0.3, 0.95, 0.5, batch_shape=(QL_RUNS,))
-        ql.reset(init_streams(QL_RUNS, 0))
+        ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), 3, 0.3, 0.95, 0.5, batch_shape=(n,))
+        ql.reset(init_streams(n, 0))
         return BatchedRunner(
             MountainCarEnv(),
             _learner(QLearningActor(ql), QLearningLoss(ql), ql.alpha),
-            runs=QL_RUNS,
-            envs=QL_ENVS,
+            runs=n,
+            envs=envs,
             episodes=1_000_000,
             metrics="steps",
             block=128,
@@ -119,11 +120,11 @@ def _runner(case: str, n: int, compile: bool, fuse: int = 1) -> BatchedRunner:
     )
 
 
-def throughput(case: str, n: int, steps: int, repeats: int, compile: bool, fuse: int = 1) -> dict:
-    """Time ``BatchedRunner.run``: the first call (compilation included: ``compile_s``), then the best of
+def throughput(case: str, n: int, steps: int, repeats: int, compile: bool, fuse: int = 1, envs: int = 1) -> dict:
+    """Time ``BatchedRunner.run``: the first call (compilation included: ``warm_up_s``), then the best of
     ``repeats`` timings of ``steps`` batched steps (``run_steps_per_s``, wall clock; ``cpu_run_steps_per_s``
     from this process's CPU time), and the graphs compiled (1 unless something recompiles)."""
-    runner = _runner(case, n, compile, fuse)
+    runner = _runner(case, n, compile, fuse, envs)
     per_step = runner.runs * runner.envs
     steps = max(runner.block, steps // runner.block * runner.block)
     graphs = counters["stats"]["unique_graphs"]
@@ -139,21 +140,25 @@ def throughput(case: str, n: int, steps: int, repeats: int, compile: bool, fuse:
     return {
         "run_steps_per_s": per_step * steps / best,
         "cpu_run_steps_per_s": per_step * steps / best_cpu,
-        "compile_s": compile_s,
+        "warm_up_s": compile_s,
         "graphs": counters["stats"]["unique_graphs"] - graphs,
     }
 
 
+def _label(row: dict) -> str:
+    return row["mode"] + (f" K={row['fuse']}" if row["mode"] == "compiled" else "")
+
+
 def cartpole_wall_estimate(rows: list[dict]) -> dict[str, float]:
-    """Expected stepping time of the cart-pole recipe's full preset (100 runs, both learners) per compiled
-    ``fuse`` setting, from the N = 100 timings: compile time + CARTPOLE_STEPS / batched steps per second,
-    summed over the two learners."""
+    """Expected stepping time of the cart-pole recipe's full preset (100 runs, both learners) per mode (and
+    compiled ``fuse``), from the N = 100 timings: first call (compile) + CARTPOLE_STEPS / batched steps per
+    second, summed over the two learners."""
     out = {}
-    for fuse in {r["fuse"] for r in rows if r["mode"] == "compiled"}:
-        got = {r["case"]: r["n"][100] for r in rows if r["mode"] == "compiled" and r["fuse"] == fuse and 100 in r["n"]}
+    for label in {_label(r) for r in rows}:
+        got = {r["case"]: r for r in rows if _label(r) == label and 100 in r["run_steps_per_s"]}
         if {"gpomdp/cartpole", "nac/cartpole"} <= set(got):
-            out[str(fuse)] = sum(
-                CARTPOLE_STEPS * 100 / got[c]["run_steps_per_s"] + got[c]["compile_s"]
+            out[label] = sum(
+                CARTPOLE_STEPS * 100 / got[c]["run_steps_per_s"][100] + got[c]["warm_up_s"][100]
                 for c in ("gpomdp/cartpole", "nac/cartpole")
             )
     return out
@@ -182,6 +187,17 @@ def finished_runs(results: Path) -> dict:
             "finished": bool((state["ep_count"] >= cfg["episodes"]).all()),
         }
     return out
+
+
+def _cell(timed: dict, n: int, mode: str) -> str:
+    if n not in timed:
+        return "-"
+    t = timed[n]
+    return (
+        f"{t['run_steps_per_s'] / 1e6:.2f}M ({t['cpu_run_steps_per_s'] / 1e6:.2f}M)"
+        + (f" {t['warm_up_s']:.0f}s" if mode == "compiled" else "")
+        + (f" {t['graphs']}g" if t["graphs"] > 1 else "")
+    )
 
 
 def _fuses(values: list[str], case: str) -> list[int]:
@@ -219,27 +235,28 @@ def main() -> None:
     for case in args.cases:
         modes = [] if args.no_eager else [("eager", 1)]
         modes += [("compiled", k) for k in _fuses(args.fuse, case)] if args.compile else []
-        # QL runs at its recipe's shape (10 runs x 1000 envs) whatever N: timed once
-        sizes = [100] if case.startswith("qlearning") else args.runs
+        # QL tables are 81000 cells per run: N = 1000 runs would need gigabytes, so QL stops at 100
+        sizes = [n for n in args.runs if not (case.startswith("qlearning") and n > 100)]
         for mode, fuse in modes:
             timed = {
                 n: throughput(case, n, max(32, args.steps // (1 + n // 100)), args.repeats, mode == "compiled", fuse)
                 for n in sizes
             }
-            rows.append({"case": case, "mode": mode, "fuse": fuse, "n": timed})
-            label = f"{mode}" + (f" K={fuse}" if mode == "compiled" else "")
-            cells = {
-                n: f"{t['run_steps_per_s'] / 1e6:.2f}M ({t['cpu_run_steps_per_s'] / 1e6:.2f}M)"
-                + (f" {t['compile_s']:.0f}s" if mode == "compiled" else "")
-                + (f" {t['graphs']}g" if t["graphs"] > 1 else "")
-                for n, t in timed.items()
-            }
-            if case.startswith("qlearning"):
-                line = f"{cells[100]:>22s}   ({QL_RUNS} runs x {QL_ENVS} envs, env-steps/s)"
-            else:
-                line = " ".join(f"{cells[n]:>22s}" for n in args.runs)
-            print(f"{case:24s} {label:13s} {line}", flush=True)
-    print("cells: run-steps/s wall (from CPU time), compile time of the first call; Ng: N graphs compiled")
+            row = {"case": case, "mode": mode, "fuse": fuse}
+            row |= {key: {n: t[key] for n, t in timed.items()} for key in next(iter(timed.values()))}
+            rows.append(row)
+            print(f"{case:24s} {_label(row):13s} " + " ".join(f"{_cell(timed, n, mode):>22s}" for n in args.runs))
+    print("cells: run-steps/s wall (from CPU time), first call (compiled: compile time) s; Ng: N graphs compiled")
+    ql_recipe = None
+    if args.compile and "qlearning/mountain_car" in args.cases:  # at its recipe's shape
+        t = throughput("qlearning/mountain_car", QL_RUNS, args.steps, args.repeats, True, 1, QL_ENVS)
+        ql_recipe = {"runs": QL_RUNS, "envs": QL_ENVS, **t}
+        ql_recipe["thesis_budget_s_per_episode_step"] = QL_RUNS * 1e7 / t["cpu_run_steps_per_s"]
+        print(
+            f"qlearning/mountain_car at its recipe's {QL_RUNS} runs x {QL_ENVS} envs, compiled: "
+            f"{t['run_steps_per_s'] / 1e6:.2f}M env-steps/s ({t['cpu_run_steps_per_s'] / 1e6:.2f}M from CPU time); "
+            f"10 runs x 1e7 episodes of L steps: ~{ql_recipe['thesis_budget_s_per_episode_step']:.0f} L s (CPU rate)"
+        )
     result = {
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,
@@ -247,12 +264,14 @@ def main() -> None:
         "cold_compile": args.cold,
         "throughput": rows,
     }
+    if ql_recipe is not None:
+        result["qlearning_recipe_shape"] = ql_recipe
     expected = cartpole_wall_estimate(rows)
     if expected:
         result["cartpole_full_preset_expected_s"] = expected
-        for fuse, wall in expected.items():
+        for label, wall in expected.items():
             print(
-                f"cart-pole recipe, full preset (compiled, fuse {fuse}): ~{wall:.0f} s expected "
+                f"cart-pole recipe, full preset ({label}): ~{wall:.0f} s expected "
                 f"({CARTPOLE_STEPS} batched steps per learner at N = 100, plus compile)"
             )
     if args.recipes:
