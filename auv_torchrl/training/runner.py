@@ -304,6 +304,11 @@ class BatchedRunner:
                 f"checkpoint {path}: configuration {config} differs from {self._config()}; delete "
                 f"it, or run without --resume, to start over"
             )
+        if state["step_count"] % self.fuse:
+            raise ValueError(
+                f"checkpoint {path}: stopped at step {state['step_count']}, not a multiple of fuse={self.fuse}; "
+                f"resume it with a fuse that divides {state['step_count']}"
+            )
         for L, s in zip(self.learners, state["learners"]):
             L.load_state_dict(s)
         self.streams.load_state_dict(state["streams"])
@@ -312,11 +317,6 @@ class BatchedRunner:
             setattr(self, k, state[k].clone())
         self._curves = state["curves"].clone()
         self.step_count, self._u, self.wall_s = state["step_count"], state["u"], state["wall_s"]
-        if self.step_count % self.fuse:
-            raise ValueError(
-                f"checkpoint {path}: stopped at step {self.step_count}, not a multiple of fuse={self.fuse}; resume "
-                f"it with a fuse that divides {self.step_count}"
-            )
 
     def _step(self) -> None:
         """``fuse`` transitions of every env. Every env draws its action and a candidate start state each step
