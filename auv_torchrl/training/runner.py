@@ -159,6 +159,9 @@ class BatchedRunner:
             at the first chunk boundary at or past each multiple of its period, so at the same steps as
             ``fuse=1`` when ``fuse`` divides the period. Compile time grows with ``fuse`` (the steps are
             unrolled). A ``run(callback=...)`` needs ``fuse=1``.
+        threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
+            for it). 1 by default: a batched step's ops are too small to split, and more threads only add
+            fork/join waits, which on a shared machine cost several times the step itself.
 
     A loss with ``maintain()`` and an integer ``maintain_every`` (e.g. a periodic refactorisation of a
     Sherman-Morrison inverse) gets ``loss.maintain()`` called eagerly, outside the compiled step, after each
@@ -180,10 +183,18 @@ class BatchedRunner:
         compile: bool = False,
         action_keys: list[NestedKey] | None = None,
         fuse: int = 1,
+        threads: int = 1,
     ):
         if isinstance(fuse, bool) or not isinstance(fuse, int):
             raise TypeError(f"fuse: expected an int, got {type(fuse).__name__}")
-        for name, v in (("runs", runs), ("episodes", episodes), ("envs", envs), ("block", block), ("fuse", fuse)):
+        for name, v in (
+            ("runs", runs),
+            ("episodes", episodes),
+            ("envs", envs),
+            ("block", block),
+            ("fuse", fuse),
+            ("threads", threads),
+        ):
             if int(v) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {v}")
         if block % fuse:
@@ -210,6 +221,7 @@ class BatchedRunner:
         self._continues = "previous" in inspect.signature(env.start_states).parameters
         self.last_step = None
         self.runs, self.episodes, self.envs, self.block, self.fuse = runs, episodes, envs, block, fuse
+        self.threads = int(threads)
         self.seed, self.first_run = seed, first_run
         self.streams = BatchedStreams((runs, envs), 2 * seed, first=first_run * envs)
         self.batch = torch.Size((runs,) if envs == 1 else (runs, envs))
@@ -480,9 +492,11 @@ class BatchedRunner:
         logged = (self.step_count, time.perf_counter())  # the last log's step and time
         wrapper = contextlib.nullcontext()
         if self.compiled:
-            import torch._inductor.config
+            import torch._inductor.config as inductor_config
 
-            wrapper = torch._inductor.config.patch(cpp_wrapper=True)
+            wrapper = inductor_config.patch(cpp_wrapper=True)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
         try:
             with wrapper:  # compiled kernels called from C++ (see compile above)
                 while remaining and (until_step is None or self.step_count < until_step):
@@ -502,6 +516,7 @@ class BatchedRunner:
                         self.wall_s = time.perf_counter() - t0
                         self.save(checkpoint)
         finally:
+            torch.set_num_threads(threads)
             bar.close()
             self.wall_s = time.perf_counter() - t0
         if logger is not None and self.step_count > logged[0]:

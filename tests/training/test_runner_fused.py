@@ -153,3 +153,17 @@ def test_maintain_every_is_checked():
     loss = Maintained(learner.actor, 0)
     with pytest.raises(ValueError, match="maintain_every"):
         BatchedRunner(Walk(), Learner(learner.actor, loss, learner.optimizer), runs=2, episodes=3)
+
+
+def test_run_steps_with_the_runners_threads_and_restores_the_callers():
+    seen = []
+    r = BatchedRunner(Walk(), gpomdp_learner(2), runs=2, episodes=3, seed=5, block=16, threads=1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        r.run(callback=lambda runner: seen.append(torch.get_num_threads()))
+        assert set(seen) == {1} and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(ValueError, match="threads: must be >= 1"):
+        BatchedRunner(Walk(), gpomdp_learner(2), runs=2, episodes=3, threads=0)
