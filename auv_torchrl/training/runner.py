@@ -490,15 +490,23 @@ class BatchedRunner:
         remaining = bool((self.ep_count < self.episodes).any())
         t0 = time.perf_counter() - self.wall_s
         logged = (self.step_count, time.perf_counter())  # the last log's step and time
-        wrapper = contextlib.nullcontext()
+        wrapper = contextlib.ExitStack()
         if self.compiled:
+            import torch._dynamo.config as dynamo_config
             import torch._inductor.config as inductor_config
 
-            wrapper = inductor_config.patch(cpp_wrapper=True)
+            wrapper.enter_context(inductor_config.patch(cpp_wrapper=True))
+            # every runner of a process (a recipe's learners, a sweep worker's trials) compiles the same code
+            # object with its own shapes: past dynamo's recompile limit (8) it would silently run eager
+            wrapper.enter_context(
+                dynamo_config.patch(
+                    recompile_limit=1 << 20, accumulated_recompile_limit=1 << 20, fail_on_recompile_limit_hit=True
+                )
+            )
         threads = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:
-            with wrapper:  # compiled kernels called from C++ (see compile above)
+            with wrapper:  # compiled kernels called from C++, never an eager fallback (see compile above)
                 while remaining and (until_step is None or self.step_count < until_step):
                     before = self.step_count
                     self._step()
