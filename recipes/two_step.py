@@ -33,16 +33,21 @@ import torch
 
 from auv_torchrl import io
 from auv_torchrl.envs.cable_tracking import LAYOUTS, CableTrackingEnv, RealityGap
-from auv_torchrl.envs.cable_tracking.references import mean_returns, proportional_action, zero_action
+from auv_torchrl.envs.cable_tracking.references import (
+    PROPORTIONAL_GAINS,
+    mean_returns,
+    proportional_action,
+    zero_action,
+)
 from auv_torchrl.export import export_policy
 from auv_torchrl.modules import GaussianHead, LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.cable import DOFS, sub_policy_mesh
-from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger
+from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
 from auv_torchrl.training.long_run import long_runs, select_run
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, write_results
-from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
+from auv_torchrl.training.runner import STEPS, BatchedRunner, Learner, init_streams
 
 
 @dataclass
@@ -102,11 +107,37 @@ class Args:
     """batched steps between step-1 checkpoints"""
     progress: bool = True
     """tqdm progress bars"""
+    preset: str = "library"
+    """"library": the thesis's algorithms with the changes in LIBRARY (NAC's KL trust region, ...);
+    "thesis": the thesis's settings (the field defaults). Explicit flags override"""
+    nac_max_kl: float = 0.0
+    """NAC's KL trust region on the actor step (NACLoss max_kl; not in the thesis); 0: off (the thesis)"""
+    nac_fisher_rate: float = 1e-3
+    """rate of the running Fisher matrix the KL cap measures the step in (NACLoss fisher_rate)"""
+    sweep_altitudes: str = "0.6,0.8,1.0,1.2,1.4,1.6"
+    """altitudes [m] of the altitude sweep (6.4.6): the transferred policy, fixed, on the "real" vehicles"""
+    sweep_runs: int = 10
+    """long runs per test at each altitude of the sweep"""
 
 
 QUICK = dict(
-    runs=3, episodes=8, tests=2, real_runs=4, altitude_up_run=2, altitude_down_run=3, reference_starts=64, compile=False
+    runs=3,
+    episodes=8,
+    tests=2,
+    real_runs=4,
+    altitude_up_run=2,
+    altitude_down_run=3,
+    reference_starts=64,
+    compile=False,
+    sweep_altitudes="0.6,1.2",
+    sweep_runs=1,
 )
+LIBRARY = dict(nac_max_kl=1e-5)  # --preset library: issue 10's changes (EVIDENCE)
+PRESETS = {"thesis": {}, "library": LIBRARY}
+# the one-line evidence for each LIBRARY change (issue 10's experiments, experiments/issue10/step10_*.py, seed 0)
+EVIDENCE = {
+    "nac_max_kl": "TODO",
+}
 THESIS = {
     "nac_sway": (-15.0, 1100.0),
     "nac_yaw": (-6.0, 1400.0),
@@ -129,6 +160,15 @@ def sub_policy_keys(loss, dof: str):
     return loss
 
 
+def nac_trust_region(args: Args) -> dict:
+    """NACLoss's KL-cap arguments from ``args`` (none when ``nac_max_kl`` is 0: the thesis's Algorithm 10)."""
+    if args.nac_max_kl < 0:
+        raise ValueError(f"nac_max_kl: must be >= 0 (0: off), got {args.nac_max_kl}")
+    if args.nac_max_kl == 0:
+        return {}
+    return dict(max_kl=args.nac_max_kl, fisher_rate=args.nac_fisher_rate, step_size=args.nac_alpha)
+
+
 def nac_learners(args: Args, runs: int, streams) -> list[Learner]:
     """NAC (Algorithm 10) sub-policies: linear Gaussian actors, critic [x1^2, x1 x2, x2^2, 1], SGD(alpha)."""
     learners = []
@@ -144,6 +184,7 @@ def nac_learners(args: Args, runs: int, streams) -> list[Learner]:
                 gamma=args.gamma,
                 beta=args.beta,
                 epsilon=np.radians(args.epsilon_deg),
+                **nac_trust_region(args),
             ),
             d,
         )
@@ -165,6 +206,30 @@ def gpomdp_learners(args: Args, runs: int, streams) -> list[Learner]:
 
 ACTION_KEYS = [f"action_{d}" for d in DOFS]
 DOF_METRICS = {d: f"reward_{d}" for d in DOFS}
+
+K_REF = {"sway": PROPORTIONAL_GAINS[:2], "yaw": PROPORTIONAL_GAINS[2:]}
+"""The hand-written proportional controller's gains per sub-policy, the scale a runaway gain is measured against."""
+RUNAWAY_GAIN = 10.0
+"""A sub-policy gain K has run away when max_i |K_i| > RUNAWAY_GAIN max_i |K_ref,i| (20 for both DoFs)."""
+STEP1_WINDOW = 100
+"""Episodes of the first and last block in step 1's "ends below its start" test and checkpoint tables."""
+
+
+def gain_runaway(K: np.ndarray, dof: str) -> np.ndarray:
+    """``[runs]`` True where the gain ``K`` ``[runs, ...]`` left RUNAWAY_GAIN x the reference's scale."""
+    K = np.asarray(K).reshape(len(K), -1)
+    return np.abs(K).max(-1) > RUNAWAY_GAIN * max(abs(k) for k in K_REF[dof])
+
+
+def below_start(curves: np.ndarray, window: int = STEP1_WINDOW) -> np.ndarray:
+    """``[runs]`` True where a run's mean over its last ``window`` episodes is below its first ``window``'s."""
+    w = max(1, min(window, curves.shape[1] // 2))
+    return np.nanmean(curves[:, -w:], 1) < np.nanmean(curves[:, :w], 1)
+
+
+def nac_gains(state: dict) -> np.ndarray:
+    """``[runs, 2]`` the linear Gaussian gains K in a NAC sub-policy loss's state dict."""
+    return state["actor_network.policy.mean.K"].detach().reshape(-1, 2).double().numpy()
 
 
 def step1(args: Args, out: Path):
@@ -231,6 +296,7 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
         "total": per_dof["sway"] + per_dof["yaw"],
         "traces": {k: v.numpy() for k, v in traces.items()},
         "actor": {d: L.actor.policy for d, L in zip(DOFS, learners)},
+        "gains": {d: L.actor.policy.K.detach().reshape(n, -1).double().numpy() for d, L in zip(DOFS, learners)},
     }
 
 
@@ -403,10 +469,12 @@ def layouts_figure(out: Path, layouts: dict) -> Path:
 
 
 def main(args: Args) -> dict:
-    args = apply_preset(args, QUICK)
+    args = select_preset(apply_preset(args, QUICK), PRESETS)
+    nac_trust_region(args)  # a bad --nac-max-kl fails before step 1
+    altitudes(args)  # and a bad --sweep-altitudes
     out = Path(args.out)
     results, real, layouts, what = run(args, out)
-    figs = figures(out, results, real, layouts, args)
+    figs = figures(out, results, real, layouts, args) + [altitude_figure(out, real["altitude_sweep"])]
     summary = write_results(
         out,
         recipe="two_step",
@@ -414,11 +482,163 @@ def main(args: Args) -> dict:
         results=results,
         references={},
         title="Two-step learning (thesis 6.4): simulation, then the real vehicle",
-        what_was_run=what,
+        what_was_run=preset_text(args) + what,
         figures=[str(f) for f in figs],
+        preset=args.preset,
     )
-    io.write_text(out / "report.md", (out / "report.md").read_text() + step2_report(real, layouts, args))
+    nac = torch.load(out / "nac_step1.pt", weights_only=True)
+    io.write_text(
+        out / "report.md",
+        (out / "report.md").read_text()
+        + step1_report(results, nac, args)
+        + step2_report(real, layouts, args)
+        + altitude_report(real["altitude_sweep"], args),
+    )
     return summary
+
+
+def preset_text(args: Args) -> str:
+    """The preset and, for each LIBRARY change in force, its value and evidence (issue 10), for the report."""
+    changes = [f"{k} = {v} ({EVIDENCE[k]})" for k, v in LIBRARY.items() if getattr(args, k) == v]
+    return f"Preset: {args.preset}" + (
+        "; changes from the thesis's settings, each with its evidence (issue 10): " + "; ".join(changes) + ". "
+        if changes
+        else " (the thesis's settings). "
+    )
+
+
+def step1_report(results: dict, nac: dict, args: Args) -> str:
+    """The markdown section on step 1: per sub-policy NAC vs GPOMDP at checkpoints (mean of the block of
+    episodes ending there, +- 95% over runs) and the runaway runs (``gain_runaway``, ``below_start``)."""
+    w = max(1, min(STEP1_WINDOW, args.episodes))
+    marks = sorted({e for e in (w, 2 * w, 5 * w, 10 * w, 15 * w, 20 * w, args.episodes) if w <= e <= args.episodes})
+    lines = ["", "## Step 1: NAC vs GPOMDP at checkpoints, runaway runs (6.4.4)", ""]
+    lines += [
+        f"Mean reward per episode over the {w} episodes ending at each checkpoint, +- 95% over the {args.runs} runs.",
+        "",
+        "| sub-policy | algorithm | " + " | ".join(f"ep {e}" for e in marks) + " |",
+        "|---|---|" + "---|" * len(marks),
+    ]
+    ahead = {}
+    for d in DOFS:
+        blocks = {}
+        for algo in ("nac", "gpomdp"):
+            c = results[f"{algo}_{d}"].curves
+            blocks[algo] = [np.nanmean(c[:, e - w : e], 1) for e in marks]
+            ci = [1.96 * b.std(ddof=1) / np.sqrt(len(b)) if len(b) > 1 else float("nan") for b in blocks[algo]]
+            cells = " | ".join(f"{b.mean():.2f} +- {h:.2f}" for b, h in zip(blocks[algo], ci))
+            lines.append(f"| {d} | {algo} | {cells} |")
+        ahead[d] = [bool(n.mean() > g.mean()) for n, g in zip(blocks["nac"], blocks["gpomdp"])]
+    lines.append("")
+    for d in DOFS:
+        lines.append(f"- {d}: NAC ahead of GPOMDP at {sum(ahead[d])} of {len(marks)} checkpoints.")
+    lines += [
+        "",
+        f"Runaway runs: a NAC gain with max |K_i| > {RUNAWAY_GAIN:g} x the proportional controller's max |K_ref,i| "
+        f"(K_ref sway {K_REF['sway']}, yaw {K_REF['yaw']}), or a run whose last {w} episodes' mean is below its "
+        f"first {w}'s (ends below its start).",
+        "",
+        "| sub-policy | algorithm | gain runaway | ends below its start | worst 3 runs (last block) |",
+        "|---|---|---|---|---|",
+    ]
+    for d in DOFS:
+        for algo in ("nac", "gpomdp"):
+            c = results[f"{algo}_{d}"].curves
+            gain = np.flatnonzero(gain_runaway(nac_gains(nac[d]), d)).tolist() if algo == "nac" else "n/a"
+            below = np.flatnonzero(below_start(c, w)).tolist()
+            last = np.nanmean(c[:, -w:], 1)
+            worst = ", ".join(f"run {i}: {last[i]:.2f}" for i in np.argsort(last)[:3])
+            lines.append(f"| {d} | {algo} | {gain} | {below} | {worst} |")
+    return "\n".join(lines) + "\n"
+
+
+def altitudes(args: Args) -> list[float]:
+    """The altitude sweep's altitudes [m] from ``args.sweep_altitudes`` (comma separated, each > 0)."""
+    try:
+        values = [float(a) for a in args.sweep_altitudes.split(",") if a.strip()]
+    except ValueError:
+        raise ValueError(f"sweep_altitudes: expected comma-separated numbers, got {args.sweep_altitudes!r}") from None
+    if not values or not all(np.isfinite(a) and a > 0 for a in values):
+        raise ValueError(f"sweep_altitudes: expected positive altitudes, got {args.sweep_altitudes!r}")
+    return values
+
+
+def altitude_sweep(args: Args, nac_state: dict) -> dict:
+    """6.4.6's question for a fixed policy: step 1's transferred NAC sub-policies (not learning; actions
+    sampled from N(Kx, sigma^2) as in step 2) for ``sweep_runs`` long runs on each of the ``tests`` reality-gap
+    vehicles at every altitude of ``sweep_altitudes``; the same vehicles and streams at each altitude.
+    Returns ``{altitude: {sway, yaw, total, steps: (mean, 95% half-width) over tests x runs}}``."""
+    out = {}
+    n = args.tests
+    for alt in altitudes(args):
+        env = CableTrackingEnv(
+            reward="continuous",
+            long_run=True,
+            long_run_max_steps=args.real_max_steps,
+            reality_gap=RealityGap(seed=args.seed),
+            batch_size=(n,),
+            seed=args.seed,
+            altitude_m=alt,
+        )
+        actors = []
+        for d, L in zip(DOFS, nac_learners(args, n, None)):
+            L.loss.load_state_dict(select_run(nac_state[d], nac_state["best"], n))
+            actors.append(Learner(L.actor))  # acts only: the policy stays the transferred one
+        runner = BatchedRunner(
+            env,
+            actors,
+            runs=n,
+            episodes=args.sweep_runs,
+            seed=args.seed + 11,
+            metrics=DOF_METRICS | {"steps": STEPS},
+            action_keys=ACTION_KEYS,
+        )
+        m = {k: v.numpy() for k, v in runner.run().metrics.items()}
+        m["total"] = m["sway"] + m["yaw"]
+        out[alt] = {
+            k: (float(v.mean()), float(1.96 * v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan"))
+            for k, v in m.items()
+        }
+    return out
+
+
+def altitude_figure(out: Path, sweep: dict) -> Path:
+    """Reward per long run against altitude for the fixed transferred policy (6.4.6), sway, yaw and total."""
+    alts = sorted(sweep)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in ("total", "yaw", "sway"):
+        ax.errorbar(alts, [sweep[a][key][0] for a in alts], [sweep[a][key][1] for a in alts], capsize=3, label=key)
+    ax.axvline(0.8, color="0.4", ls="--", lw=1)
+    ax.set(
+        xlabel="altitude [m]",
+        ylabel="reward per long run",
+        title="fixed transferred policy on the real vehicles vs altitude (6.4.6)",
+    )
+    ax.legend(fontsize=7)
+    return _save(fig, out / "fig_altitude_sweep.png")
+
+
+def altitude_report(sweep: dict, args: Args) -> str:
+    """The markdown table of the altitude sweep."""
+    lines = [
+        "",
+        "## Reward vs altitude for the fixed transferred policy (6.4.6)",
+        "",
+        f"Step 1's transferred NAC policy, not learning (actions sampled as in step 2), {args.sweep_runs} long runs "
+        f"on each of the {args.tests} reality-gap vehicles per altitude (same vehicles and streams at every altitude); "
+        "mean per long run +- 95% over tests x runs. The camera is a pinhole (x_g = lateral offset / altitude), so a "
+        "higher altitude shrinks x_g and the sway cost; Theta, and so the yaw cost, does not depend on altitude.",
+        "",
+        "| altitude [m] | sway | yaw | sway + yaw | steps per run |",
+        "|---|---|---|---|---|",
+    ]
+    ref = sweep.get(0.8, next(iter(sweep.values())))["total"][0]
+    for a in sorted(sweep):
+        r = sweep[a]
+        cells = " | ".join(f"{r[k][0]:.2f} +- {r[k][1]:.2f}" for k in ("sway", "yaw", "total"))
+        change = f" ({(r['total'][0] - ref) / abs(ref):+.1%} vs 0.8 m)" if a != 0.8 and 0.8 in sweep else ""
+        lines.append(f"| {a:g} | {cells}{change} | {r['steps'][0]:.0f} |")
+    return "\n".join(lines) + "\n"
 
 
 def step2_report(real: dict, layouts: dict, args: Args) -> str:
@@ -450,6 +670,7 @@ def step2_report(real: dict, layouts: dict, args: Args) -> str:
     ]
     start = np.mean(total[:, :k], 1, keepdims=True)
     runaway = [(i, int(np.argmax(row))) for i, row in enumerate(total < 10 * start) if row.any()]
+    gains = {d: np.asarray(real["gains"][d]) for d in DOFS}
     lines += [
         (
             "Runaway tests (a run's reward below 10x the test's first runs): "
@@ -457,6 +678,25 @@ def step2_report(real: dict, layouts: dict, args: Args) -> str:
         )
         if runaway
         else "No test ran away (every run's reward within 10x of the test's first runs).",
+        "",
+        f"Per test: the first {k} runs against the {k} before the altitude change (runs {up - k + 1}-{up}), the "
+        f"least-squares slope of the reward over runs 1-{up}, and the final gains (runaway: max |K_i| > "
+        f"{RUNAWAY_GAIN:g} x the proportional controller's).",
+        "",
+        f"| test | first {k} | runs {up - k + 1}-{up} | improved | slope per run (1-{up}) | final K sway | "
+        "final K yaw | gain runaway |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for i in range(args.tests):
+        first, before = np.mean(total[i, :k]), np.mean(total[i, max(0, up - k) : up])
+        slope = np.polyfit(np.arange(up), total[i, :up], 1)[0] if up >= 2 else float("nan")
+        ran = [d for d in DOFS if gain_runaway(gains[d][i : i + 1], d)[0]]
+        lines.append(
+            f"| {i} | {first:.2f} | {before:.2f} | {'yes' if before > first else 'no'} | {slope:+.3f} | "
+            f"{np.round(gains['sway'][i].ravel(), 3).tolist()} | {np.round(gains['yaw'][i].ravel(), 3).tolist()} | "
+            f"{', '.join(ran) if ran else 'no'} |"
+        )
+    lines += [
         "",
         "Learned policy (test 0, mean actions) on the layouts of fig. 52 (thesis: tracks all four):",
         "",
@@ -493,6 +733,7 @@ def run(args: Args, out: Path):
     real = real_learning(args, torch.load(out / "nac_step1.pt", weights_only=True), out)
     layouts = layouts_test(args, real["actor"])
     wall2 = time.perf_counter() - t0
+    real["altitude_sweep"] = altitude_sweep(args, torch.load(out / "nac_step1.pt", weights_only=True))
     # test 0's adapted policy, the one the layouts test drives, for the robot (mean actions)
     exported = export_policy(real["actor"], out / "policy", run=0)
     io.write_json(
@@ -504,6 +745,7 @@ def run(args: Args, out: Path):
             "transferred_run": best,
             "observation": args.observation,
             "exported_policy": {k: str(v) for k, v in exported.items()},
+            "altitude_sweep": {f"{a:g}": v for a, v in real["altitude_sweep"].items()},
             "reward_per_run": {"total": real["total"].tolist(), **{d: v.tolist() for d, v in real["per_dof"].items()}},
             "layouts": {
                 k: {
