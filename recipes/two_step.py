@@ -709,6 +709,13 @@ def step2_report(real: dict, layouts: dict, args: Args) -> str:
     return "\n".join(lines) + "\n"
 
 
+def transfer_run(sway: np.ndarray, yaw: np.ndarray) -> int:
+    """The step-1 NAC run whose learner goes to the robot (6.4.1): the best sway + yaw return over the last
+    10% of the episodes (curves ``[runs, episodes]``)."""
+    tail = max(1, sway.shape[1] // 10)
+    return int(np.nanargmax(sway[:, -tail:].sum(1) + yaw[:, -tail:].sum(1)))
+
+
 def run(args: Args, out: Path):
     """Step 1, step 2 with the altitude changes, and the layouts test; writes ``step2.json``."""
     curves, nac, walls = step1(args, out)
@@ -723,10 +730,7 @@ def run(args: Args, out: Path):
         )
         for k, c in curves.items()
     }
-    finals = results["nac_sway"].curves[:, -max(1, args.episodes // 10) :].sum(1) + results["nac_yaw"].curves[
-        :, -max(1, args.episodes // 10) :
-    ].sum(1)
-    best = int(np.nanargmax(finals))
+    best = transfer_run(results["nac_sway"].curves, results["nac_yaw"].curves)
     nac_state = nac | {"best": best}
     io.save_torch(out / "nac_step1.pt", nac_state)  # the learner that goes to the robot (6.4.1)
     t0 = time.perf_counter()

@@ -9,9 +9,9 @@ every ``--chunk`` episodes, to compare one factor at a time and to follow single
 per experiment goes to ``experiments/issue10/out/step10_results.jsonl``; the curves and gain histories to
 ``results/issue10/step10_<tag>.npz`` (git-ignored).
 
-Runaway (the definition used in the report): a run whose sub-policy gain leaves max_i |K_i| <= 10 max_i |K_ref,i|
-(K_ref the hand-written proportional controller's gains, ``references.PROPORTIONAL_GAINS``: 20 for both DoFs), or
-whose last-100-episode mean return is below its first-100-episode mean ("ends below its start").
+Runaway (the recipe's definitions, ``two_step.gain_runaway`` / ``below_start``): a run whose sub-policy gain leaves
+max_i |K_i| <= 10 max_i |K_ref,i| (K_ref the hand-written proportional controller's gains: 20 for both DoFs), or whose
+last-100-episode mean return is below its first-100-episode mean ("ends below its start").
 """
 
 from __future__ import annotations
@@ -28,14 +28,11 @@ import numpy as np
 import torch
 
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv
-from auv_torchrl.envs.cable_tracking.references import PROPORTIONAL_GAINS
 from auv_torchrl.training.cable import DOFS
 from auv_torchrl.training.cli import select_preset
 from auv_torchrl.training.runner import BatchedRunner, init_streams
 
 ROOT = Path(__file__).resolve().parents[2]
-K_REF = {"sway": PROPORTIONAL_GAINS[:2], "yaw": PROPORTIONAL_GAINS[2:]}
-RUNAWAY_FACTOR = 10.0
 
 
 def load_recipe():
@@ -66,10 +63,10 @@ def gains(learners) -> dict[str, np.ndarray] | None:
     return out
 
 
-def stats(curve: np.ndarray, K: np.ndarray | None, dof: str, every: int) -> dict:
+def stats(ts, curve: np.ndarray, K: np.ndarray | None, dof: str, every: int) -> dict:
     first, last = np.nanmean(curve[:, :100], 1), np.nanmean(curve[:, -100:], 1)
     n = curve.shape[0]
-    ci = lambda x: 1.96 * np.nanstd(x, ddof=1) / np.sqrt(n) if n > 1 else float("nan")  # noqa: E731
+    ci = lambda x: 1.96 * np.nanstd(x, ddof=1) / np.sqrt(n) if n > 1 else float("nan")
     checkpoints = {}
     for e in range(every, curve.shape[1] + 1, every):
         block = np.nanmean(curve[:, e - every : e], 1)
@@ -81,12 +78,11 @@ def stats(curve: np.ndarray, K: np.ndarray | None, dof: str, every: int) -> dict
         "last100_median": round(float(np.median(last)), 3),
         "worst3_last100": [round(float(v), 2) for v in np.sort(last)[:3]],
         "worst3_runs": [int(i) for i in np.argsort(last)[:3]],
-        "below_start": [int(i) for i in np.flatnonzero(last < first)],
+        "below_start": [int(i) for i in np.flatnonzero(ts.below_start(curve))],
         "checkpoints": checkpoints,
     }
     if K is not None:
-        bound = RUNAWAY_FACTOR * max(abs(k) for k in K_REF[dof])
-        out["K_gt_bound"] = [int(i) for i in np.flatnonzero(np.abs(K).max(-1) > bound)]
+        out["K_gt_bound"] = [int(i) for i in np.flatnonzero(ts.gain_runaway(K, dof))]
         out["K_median"] = [round(float(v), 3) for v in np.median(K, 0)]
     return out
 
@@ -97,6 +93,7 @@ def main():
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--first-run", type=int, default=0, help="index of the first run (run r of a larger batch)")
     ap.add_argument("--chunk", type=int, default=50, help="episodes (of 150 steps) between gain snapshots")
     ap.add_argument("--every", type=int, default=100, help="episodes per checkpoint block in the summary")
     ap.add_argument("--set", action="append", default=[], help="FIELD=VALUE of two_step.Args")
@@ -113,7 +110,7 @@ def main():
     object.__setattr__(args, "_explicit_fields", frozenset(explicit))
     args = select_preset(args, ts.PRESETS)
     make = ts.nac_learners if a.algo == "nac" else ts.gpomdp_learners
-    learners = make(args, a.runs, init_streams(a.runs, a.seed))
+    learners = make(args, a.runs, init_streams(a.runs, a.seed, first_run=a.first_run))
     env = CableTrackingEnv(batch_size=(a.runs,), reward="continuous")
     runner = BatchedRunner(
         env,
@@ -121,6 +118,7 @@ def main():
         runs=a.runs,
         episodes=a.episodes,
         seed=a.seed,
+        first_run=a.first_run,
         metrics=ts.DOF_METRICS,
         action_keys=ts.ACTION_KEYS,
         compile=not a.no_compile,
@@ -142,11 +140,12 @@ def main():
     if a.checkpoint:
         runner.save(a.checkpoint)
     curves = {d: c.numpy() for d, c in res.metrics.items()}
-    out = {"tag": a.tag, "algo": a.algo, "runs": a.runs, "episodes": a.episodes, "seed": a.seed}
+    out = {"tag": a.tag, "algo": a.algo, "runs": a.runs, "first_run": a.first_run, "episodes": a.episodes}
+    out["seed"] = a.seed
     out |= {"preset": args.preset, "set": explicit, "wall_s": round(wall, 1), "steps": res.steps}
     Kf = gains(learners)
-    for i, d in enumerate(DOFS):
-        out[d] = stats(curves[d], None if Kf is None else Kf[d], d, a.every)
+    for d in DOFS:
+        out[d] = stats(ts, curves[d], None if Kf is None else Kf[d], d, a.every)
     if a.algo == "nac":
         out["kl_capped_fraction"] = {
             d: float(L.loss.kl_capped.sum() / max(1, int(L.loss.actor_steps.sum())))

@@ -4,8 +4,6 @@ tested in tests/training/test_cable.py."""
 import json
 from pathlib import Path
 
-import torch
-
 from auv_torchrl.training.cli import select_preset
 
 
