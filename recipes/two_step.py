@@ -20,6 +20,7 @@ goes on (fig. 55; the same tests continued, as in the thesis).
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,6 +115,9 @@ class Args:
     """NAC's KL trust region on the actor step (NACLoss max_kl; not in the thesis); 0: off (the thesis)"""
     nac_fisher_rate: float = 1e-3
     """rate of the running Fisher matrix the KL cap measures the step in (NACLoss fisher_rate)"""
+    nac_init: str = "uniform"
+    """NAC's initial gains: "uniform" K_i ~ U(-b, b) (b = init_bound; "randomly initialized", 6.4.2) or "positive":
+    |K_i| of the same draws, U(0, b), the signs of a controller that steers towards the cable (K_ref's)"""
     sweep_altitudes: str = "0.6,0.8,1.0,1.2,1.4,1.6"
     """altitudes [m] of the altitude sweep (6.4.6): the transferred policy, fixed, on the "real" vehicles"""
     sweep_runs: int = 10
@@ -171,11 +175,15 @@ def nac_trust_region(args: Args) -> dict:
 
 def nac_learners(args: Args, runs: int, streams) -> list[Learner]:
     """NAC (Algorithm 10) sub-policies: linear Gaussian actors, critic [x1^2, x1 x2, x2^2, 1], SGD(alpha)."""
+    if args.nac_init not in ("uniform", "positive"):
+        raise ValueError(f"nac_init: must be 'uniform' or 'positive', got {args.nac_init!r}")
     learners = []
     for d in DOFS:
-        actor = sub_policy_actor(
-            LinearGaussian(2, 1, args.sigma2, batch_shape=(runs,), init_bound=args.init_bound, streams=streams), d
-        )
+        policy = LinearGaussian(2, 1, args.sigma2, batch_shape=(runs,), init_bound=args.init_bound, streams=streams)
+        if args.nac_init == "positive":
+            with torch.no_grad():
+                policy.mean.K.abs_()
+        actor = sub_policy_actor(policy, d)
         loss = sub_policy_keys(
             NACLoss(
                 actor,
@@ -225,6 +233,13 @@ def below_start(curves: np.ndarray, window: int = STEP1_WINDOW) -> np.ndarray:
     """``[runs]`` True where a run's mean over its last ``window`` episodes is below its first ``window``'s."""
     w = max(1, min(window, curves.shape[1] // 2))
     return np.nanmean(curves[:, -w:], 1) < np.nanmean(curves[:, :w], 1)
+
+
+def worse_than(curves: np.ndarray, level: float, window: int = STEP1_WINDOW) -> np.ndarray:
+    """``[runs]`` True where a run's mean over its last ``window`` episodes is below ``level`` (e.g. doing nothing's
+    return on the same starts: a run that ends there has not learned the behaviour, or has unlearned it)."""
+    w = max(1, min(window, curves.shape[1]))
+    return np.nanmean(curves[:, -w:], 1) < level
 
 
 def nac_gains(state: dict) -> np.ndarray:
@@ -340,12 +355,18 @@ def layouts_test(args: Args, actors: dict) -> dict:
     return results
 
 
-def references(args: Args) -> dict[str, dict[str, float]]:
-    """Per-DoF continuous returns (6.4.2) of the proportional controller and of doing nothing, step 1's start law."""
+@functools.lru_cache(maxsize=4)
+def _references(starts: int, seed: int) -> dict[str, dict[str, float]]:
     return {
-        name: mean_returns(policy, args.reference_starts, args.seed, reward="continuous")
+        name: mean_returns(policy, starts, seed, reward="continuous")
         for name, policy in (("proportional controller", proportional_action), ("no action", zero_action))
     }
+
+
+def references(args: Args) -> dict[str, dict[str, float]]:
+    """Per-DoF continuous returns (6.4.2) of the proportional controller and of doing nothing, step 1's start law
+    (computed once per ``reference_starts`` and seed: the figures and the runaway test read them)."""
+    return _references(args.reference_starts, args.seed)
 
 
 def figures(out: Path, step1_results: dict, real: dict, layouts: dict, args: Args) -> list[Path]:
@@ -532,23 +553,31 @@ def step1_report(results: dict, nac: dict, args: Args) -> str:
     lines.append("")
     for d in DOFS:
         lines.append(f"- {d}: NAC ahead of GPOMDP at {sum(ahead[d])} of {len(marks)} checkpoints.")
+    none = references(args)["no action"]
     lines += [
         "",
-        f"Runaway runs: a NAC gain with max |K_i| > {RUNAWAY_GAIN:g} x the proportional controller's max |K_ref,i| "
-        f"(K_ref sway {K_REF['sway']}, yaw {K_REF['yaw']}), or a run whose last {w} episodes' mean is below its "
-        f"first {w}'s (ends below its start).",
+        f"Runaway runs (the goal's count): a NAC gain with max |K_i| > {RUNAWAY_GAIN:g} x the proportional "
+        f"controller's max |K_ref,i| (K_ref sway {K_REF['sway']}, yaw {K_REF['yaw']}), or a run whose last {w} "
+        f"episodes' mean is worse than doing nothing on the same starts (sway {none['sway']:.2f}, yaw "
+        f"{none['yaw']:.2f}). Also listed: runs whose last {w} episodes' mean is below their first {w}'s (for runs "
+        "that converge within the first block this is within the per-episode noise).",
         "",
-        "| sub-policy | algorithm | gain runaway | ends below its start | worst 3 runs (last block) |",
-        "|---|---|---|---|---|",
+        "| sub-policy | algorithm | gain runaway | worse than no action | runaway runs | ends below its start | "
+        "worst 3 runs (last block) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for d in DOFS:
         for algo in ("nac", "gpomdp"):
             c = results[f"{algo}_{d}"].curves
-            gain = np.flatnonzero(gain_runaway(nac_gains(nac[d]), d)).tolist() if algo == "nac" else "n/a"
+            gain = gain_runaway(nac_gains(nac[d]), d) if algo == "nac" else np.zeros(len(c), bool)
+            worse = worse_than(c, none[d], w)
             below = np.flatnonzero(below_start(c, w)).tolist()
             last = np.nanmean(c[:, -w:], 1)
             worst = ", ".join(f"run {i}: {last[i]:.2f}" for i in np.argsort(last)[:3])
-            lines.append(f"| {d} | {algo} | {gain} | {below} | {worst} |")
+            lines.append(
+                f"| {d} | {algo} | {np.flatnonzero(gain).tolist() if algo == 'nac' else 'n/a'} | "
+                f"{np.flatnonzero(worse).tolist()} | {int((gain | worse).sum())} of {len(c)} | {below} | {worst} |"
+            )
     return "\n".join(lines) + "\n"
 
 

@@ -11,7 +11,8 @@ per experiment goes to ``experiments/issue10/out/step10_results.jsonl``; the cur
 
 Runaway (the recipe's definitions, ``two_step.gain_runaway`` / ``below_start``): a run whose sub-policy gain leaves
 max_i |K_i| <= 10 max_i |K_ref,i| (K_ref the hand-written proportional controller's gains: 20 for both DoFs), or whose
-last-100-episode mean return is below its first-100-episode mean ("ends below its start").
+last-100-episode mean return is worse than doing nothing on the same starts (``worse_than``); also listed: the runs
+whose last-100-episode mean is below their first 100's (``below_start``).
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ def gains(learners) -> dict[str, np.ndarray] | None:
     return out
 
 
-def stats(ts, curve: np.ndarray, K: np.ndarray | None, dof: str, every: int) -> dict:
+def stats(ts, curve: np.ndarray, K: np.ndarray | None, dof: str, every: int, none: float) -> dict:
     first, last = np.nanmean(curve[:, :100], 1), np.nanmean(curve[:, -100:], 1)
     n = curve.shape[0]
     ci = lambda x: 1.96 * np.nanstd(x, ddof=1) / np.sqrt(n) if n > 1 else float("nan")
@@ -79,6 +80,7 @@ def stats(ts, curve: np.ndarray, K: np.ndarray | None, dof: str, every: int) -> 
         "worst3_last100": [round(float(v), 2) for v in np.sort(last)[:3]],
         "worst3_runs": [int(i) for i in np.argsort(last)[:3]],
         "below_start": [int(i) for i in np.flatnonzero(ts.below_start(curve))],
+        "worse_than_no_action": [int(i) for i in np.flatnonzero(ts.worse_than(curve, none))],
         "checkpoints": checkpoints,
     }
     if K is not None:
@@ -144,8 +146,9 @@ def main():
     out["seed"] = a.seed
     out |= {"preset": args.preset, "set": explicit, "wall_s": round(wall, 1), "steps": res.steps}
     Kf = gains(learners)
+    none = ts.references(args)["no action"]
     for d in DOFS:
-        out[d] = stats(ts, curves[d], None if Kf is None else Kf[d], d, a.every)
+        out[d] = stats(ts, curves[d], None if Kf is None else Kf[d], d, a.every, none[d])
     if a.algo == "nac":
         out["kl_capped_fraction"] = {
             d: float(L.loss.kl_capped.sum() / max(1, int(L.loss.actor_steps.sum())))
