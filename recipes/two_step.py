@@ -3,7 +3,12 @@ simulator; step 2 transfers the NAC learner (actor, critic and LSTD-Q statistics
 vehicle, which keeps learning online over long runs; 6.4.6 then changes the world.
 
     python recipes/two_step.py --out results/two_step      # full: 2 x 100 runs x 2000 episodes, then 5 tests
+    python recipes/two_step.py --preset thesis --out results/two_step_thesis   # the thesis's settings exactly
     python recipes/two_step.py --quick --out /tmp/two_step  # the demo: a few minutes
+
+``--preset library`` (the default) is the thesis's algorithms plus the changes in ``LIBRARY``, each with its
+evidence in ``EVIDENCE`` (issue 10, ``experiments/issue10/step10_*.py``) and in the report; GPOMDP is the thesis's
+in both presets. ``--preset thesis`` is the thesis's settings; explicit flags override either preset's values.
 
 Step 1 (6.4.2 - 6.4.4): NAC (linear Gaussian sub-policies, sigma^2 0.1, critic [x1^2, x1 x2, x2^2, 1],
 lambda 0.8, alpha 0.01, gamma 0.95, beta 0.9, epsilon 1 deg) against GPOMDP (barycentric
@@ -15,7 +20,8 @@ cable, learning online; figures like 47 / 48 (Theta and x_g of the first run), 4
 runs of one test) and 51 (reward per run of every test). 6.4.6: the learned policy (test 0's,
 actions at the mean) on the four layouts of fig. 52 (figures like 52 - 54), and the altitude
 going 0.8 -> 1.2 m at run ``altitude_up_run`` and back at ``altitude_down_run`` while learning
-goes on (fig. 55; the same tests continued, as in the thesis).
+goes on (fig. 55; the same tests continued, as in the thesis). The altitude sweep: step 1's
+transferred policy, fixed, on the same "real" vehicles at 0.6 - 1.6 m (``altitude_sweep``).
 """
 
 from __future__ import annotations

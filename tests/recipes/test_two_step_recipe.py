@@ -98,3 +98,18 @@ def test_runaway_definitions(load_recipe):
     curves = np.stack([np.r_[np.full(100, -5.0), np.full(100, -4.0)], np.r_[np.full(100, -5.0), np.full(100, -6.0)]])
     assert ts.below_start(curves).tolist() == [False, True]
     assert ts.below_start(curves[:, :4]).tolist() == [False, False]  # short curves: halves (-5 vs -5)
+    assert ts.worse_than(curves, -4.5).tolist() == [False, True]  # last 100 episodes -4 and -6
+
+
+def test_positive_start_law_flips_the_signs_of_the_same_draws(load_recipe):
+    from auv_torchrl.training.runner import init_streams
+
+    ts = load_recipe("two_step")
+    K = "actor_network.policy.mean.K"
+    uniform = ts.nac_learners(ts.Args(), 50, init_streams(50, 0))
+    positive = ts.nac_learners(ts.Args(nac_init="positive"), 50, init_streams(50, 0))
+    for u, p in zip(uniform, positive):
+        ku, kp = u.loss.state_dict()[K], p.loss.state_dict()[K]
+        assert torch.equal(kp, ku.abs()) and (ku < 0).any() and (kp >= 0).all()
+    with pytest.raises(ValueError, match="nac_init"):
+        ts.nac_learners(ts.Args(nac_init="normal"), 2, None)
