@@ -126,7 +126,7 @@ class Args:
     |K_i| of the same draws, U(0, b), the signs of a controller that steers towards the cable (K_ref's)"""
     sweep_altitudes: str = "0.6,0.8,1.0,1.2,1.4,1.6"
     """altitudes [m] of the altitude sweep (6.4.6): the transferred policy, fixed, on the "real" vehicles"""
-    sweep_runs: int = 10
+    sweep_runs: int = 5
     """long runs per test at each altitude of the sweep"""
 
 
