@@ -151,10 +151,12 @@ EVIDENCE = {
     "(step10_step1.py) no gain leaves 10 x the proportional controller's (max |K| 20), sway -0.94 +- 0.01, the cap "
     "shortening 0.06% (sway) and 2% (yaw) of the actor steps",
     "nac_init": "with the KL cap and K ~ U(-1, 1), 100 x 2000: 2 yaw runs (62, 4) never learn (-400, -231 against "
-    "doing nothing's -62): both start with both yaw gains negative (turning away from the cable) and NAC's local "
-    "ascent drives the rate gain to -8 .. -12 (a local optimum in which a large negative rate gain partly cancels "
-    "the wrong-signed angle gain); run 62 fails the same way in a batch of 20; with |K| of the same draws "
-    "(POSITIVE_RESULT)",
+    "doing nothing's -62; yaw mean -10.85 +- 8.89): both start with both yaw gains negative (steering away from "
+    "the cable) and NAC drives the rate gain to -8 .. -12 within a few hundred episodes, where the clipped action "
+    "saturates and the return is flat in K (fixed gains, step10_yaw_basin.py: -225 .. -244 for k_Theta -2 .. 2 at "
+    "k_dTheta -11.9; -4.6 at the controller's); run 62 fails the same way in a batch of 20; with |K| of the same "
+    "draws no run fails and yaw ends at -4.65 +- 0.09 (sway -0.94 +- 0.01 unchanged; the proportional "
+    "controller -4.53 / -0.85)",
 }
 THESIS = {
     "nac_sway": (-15.0, 1100.0),
