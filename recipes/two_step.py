@@ -147,9 +147,9 @@ PRESETS = {"thesis": {}, "library": LIBRARY}
 # the one-line evidence for each LIBRARY change (issue 10's experiments, experiments/issue10/step10_*.py, seed 0)
 EVIDENCE = {
     "nac_max_kl": "thesis step, 100 runs x 2000 episodes: three sway runs end near -40 (one with K ~ [2.3e3, 2.7e3]), "
-    "a yaw run at -616; 100 x 500: 12 runs with |K| > 10 without the cap, 0 with 1e-5; with the cap at 100 x 2000 "
-    "(step10_step1.py) no gain leaves 10 x the proportional controller's (max |K| 20), sway -0.94 +- 0.01, the cap "
-    "shortening 0.06% (sway) and 2% (yaw) of the actor steps",
+    "a yaw run at -616; 100 x 500 (the previous session's two_step_safeguard.py): 12 runs with |K| > 10 without the "
+    "cap, 0 with 1e-5; with the cap at 100 x 2000 (step10_step1.py) no gain leaves 10 x the proportional "
+    "controller's (|K_i| <= 20), sway -0.94 +- 0.01, the cap shortening 0.06% (sway) and 2% (yaw) of the actor steps",
     "nac_init": "with the KL cap and K ~ U(-1, 1), 100 x 2000: 2 yaw runs (62, 4) never learn (-400, -231 against "
     "doing nothing's -62; yaw mean -10.85 +- 8.89): both start with both yaw gains negative (steering away from "
     "the cable) and NAC drives the rate gain to -8 .. -12 within a few hundred episodes, where the clipped action "
