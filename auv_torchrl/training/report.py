@@ -12,15 +12,22 @@ runs; curves longer than ``max_curve_points`` are stored as the means of equal c
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
+import json
 import math
 import os
-from collections.abc import Mapping
+import shlex
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .. import io
+from .cli import EXPLICIT
 from .stats import CurveSummary, summarize
 
 # 6.1, 6.3: gpomdp, nac, qlearning; 6.2: the two GPOMDP approximators; 6.4 step 1: per sub-policy
@@ -149,9 +156,11 @@ def render_report(
     figures: list[str],
     what_was_run: str,
     max_curve_points: int = 10_000,
+    side_by_side: list[str] = (),
 ) -> str:
     """The ``report.md`` text: per algorithm our final level and episodes to converge beside the
-    thesis's and the reference optimum, each difference stated as a number."""
+    thesis's and the reference optimum, each difference stated as a number; ``side_by_side``: the lines of
+    ``render_presets`` (after that table)."""
     lines = [f"# {title}", "", what_was_run, ""]
     s0 = next(iter(results.values())).summary
     lines += [
@@ -179,6 +188,8 @@ def render_report(
         if optimum:
             row += f" {optimum[1]:.3f} | {_cmp(s.final_mean, optimum[1], r.lower_is_better)} |"
         lines.append(row)
+    if side_by_side:
+        lines += ["", *side_by_side]
     lines += ["", "## Where we differ from the thesis", ""]
     for name, r in results.items():
         s, th = r.summary, summary["thesis"][name]
@@ -229,6 +240,147 @@ def print_summary(recipe: str, parts: Mapping[str, str] | str, out: str | os.Pat
     return line
 
 
+RECORD_KEYS = ("recipe", "preset", "date", "commit", "command", "runs", "episodes", "seed", "results")
+RECORD_RESULT_KEYS = ("metric", "final_mean", "final_ci95", "episodes_to_converge")
+
+
+RUN_FLAGS = frozenset({"out", "preset", "resume", "progress", "log", "compile", "checkpoint_every"})
+"""The fields that say where and how a recipe runs, not what: setting them keeps a run a full run of its preset."""
+
+
+def is_full_run(args) -> bool:
+    """True when ``args`` (after ``cli.select_preset``) is a recipe's preset exactly: not ``quick``, and no field
+    set by the user (on the command line, or away from its default in code) beyond ``RUN_FLAGS``. Only such a
+    run is recorded as the preset's (``write_results(record=)``)."""
+    fields = {f.name: f for f in dataclasses.fields(args)}
+    explicit = getattr(args, EXPLICIT, None)
+    if explicit is None:
+        explicit = {k for k, f in fields.items() if getattr(args, k) != f.default}
+    return not getattr(args, "quick", False) and not (set(explicit) - RUN_FLAGS)
+
+
+def record_path(records: str | os.PathLike, recipe: str, preset: str) -> Path:
+    """Where a full run of ``recipe``'s ``preset`` is recorded: ``records/<recipe>_<preset>.json`` (one file per
+    preset, so two presets' runs never write the same file)."""
+    for name, v in (("recipe", recipe), ("preset", preset)):
+        if not isinstance(v, str) or not v.isidentifier():
+            raise ValueError(f"{name}: expected an identifier, got {v!r}")
+    return Path(records) / f"{recipe}_{preset}.json"
+
+
+def git_commit(where: str | os.PathLike, exclude: str | os.PathLike | None = None) -> str:
+    """The commit checked out at ``where`` (short hash), with ``" + uncommitted changes"`` when the tree differs
+    from it outside ``exclude`` (the records folder a run writes into); ``"unknown"`` outside a git repository."""
+    where = Path(where)
+    where = where if where.is_dir() else where.parent
+    while not where.exists():
+        where = where.parent
+
+    def git(*cmd):
+        return subprocess.run(["git", *cmd], cwd=where, capture_output=True, text=True, timeout=30)
+
+    try:
+        head = git("rev-parse", "--short=12", "HEAD")
+        if head.returncode:
+            return "unknown"
+        spec = ["--", ":/"] + ([f":(exclude){Path(exclude).resolve()}"] if exclude is not None else [])
+        dirty = git("status", "--porcelain", "--untracked-files=no", *spec).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head.stdout.strip() + (" + uncommitted changes" if dirty else "")
+
+
+def run_record(
+    summary: dict, *, preset: str, command: str, date: str | None = None, commit: str = "unknown"
+) -> dict:
+    """What a full run of a preset leaves for the other preset's report: per algorithm its final level, 95%
+    half-width and episodes to converge (``summary``'s), with the run's date (UTC, ISO), commit, command,
+    budget and seed."""
+    date = date or datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    results = {k: {f: summary["results"][k][f] for f in RECORD_RESULT_KEYS} for k in summary["results"]}
+    return {
+        "recipe": summary["recipe"],
+        "preset": preset,
+        "date": date,
+        "commit": commit,
+        "command": command,
+        "runs": summary["runs"],
+        "episodes": summary["episodes"],
+        "seed": summary["seed"],
+        "results": results,
+    }
+
+
+def write_record(path: str | os.PathLike, record: dict) -> Path:
+    """Write ``record`` (``run_record``) to ``path`` atomically (``io.write_json``: a crash leaves the old record)."""
+    _check_record(record, path)
+    return io.write_json(path, record)
+
+
+def read_record(path: str | os.PathLike) -> dict | None:
+    """The record at ``path``, None when there is none; a malformed record raises ``ValueError`` naming the file."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"record {path}: not JSON ({e})") from e
+    _check_record(record, path)
+    return record
+
+
+def _check_record(record, path) -> None:
+    if not isinstance(record, dict) or set(record) != set(RECORD_KEYS):
+        got = sorted(record) if isinstance(record, dict) else type(record).__name__
+        raise ValueError(f"record {path}: expected exactly the keys {sorted(RECORD_KEYS)}, got {got}")
+    for name, r in record["results"].items():
+        if not isinstance(r, dict) or set(r) != set(RECORD_RESULT_KEYS):
+            raise ValueError(f"record {path}: results[{name!r}] needs exactly the keys {list(RECORD_RESULT_KEYS)}")
+
+
+def _cell(r: Mapping | None) -> str:
+    if r is None:
+        return "not run"
+    return f"{r['final_mean']:.3f} +- {r['final_ci95']:.3f} (converged at {r['episodes_to_converge']})"
+
+
+def _budget_text(x) -> str:
+    return str(x) if not isinstance(x, Mapping) else ", ".join(f"{k} {v}" for k, v in x.items())
+
+
+def render_presets(
+    summary: dict, preset: str, presets: Sequence[str], records: Mapping[str, dict | None], thesis: str = "thesis"
+) -> list[str]:
+    """Markdown lines of the side-by-side table: per algorithm the thesis's level, then one column per preset
+    (``presets``): this run's for ``preset``, the others' from their ``records`` (``run_record``), each column's
+    source stated under the table (date, commit, command), or that no full run is recorded."""
+    cols = {p: (summary["results"] if p == preset else (records.get(p) or {}).get("results")) for p in presets}
+    label = {p: f"{p} preset" + (" (the thesis's settings)" if p == thesis else "") for p in presets}
+    head = "| algorithm | thesis | " + " | ".join(label[p] + " (ours)" for p in presets) + " |"
+    lines = ["## Thesis, thesis settings and library preset side by side", "", head, "|" + "---|" * (len(presets) + 2)]
+    for name in summary["results"]:
+        th = summary["thesis"][name]
+        ref = "n/a" if th["final_mean"] is None else f"{_g(th['final_mean'])} (~{_g(th['episodes_to_converge'])})"
+        row = [(cols[p] or {}).get(name) for p in presets]
+        lines.append(f"| {name} | {ref} | " + " | ".join(_cell(r) for r in row) + " |")
+    lines += ["", "Final level +- 95% half-width over runs (episodes to converge), seed as stated. Columns:"]
+    for p in presets:
+        rec = records.get(p)
+        if p == preset:
+            lines.append(f"- {label[p]}: this run ({_budget_text(summary['runs'])} runs x "
+                         f"{_budget_text(summary['episodes'])} episodes, seed {summary['seed']}).")
+        elif rec is None:
+            lines.append(f"- {label[p]}: no full run recorded.")
+        else:
+            lines.append(
+                f"- {label[p]}: the recorded full run of {rec['date']}, commit {rec['commit']}, "
+                f"`{rec['command']}` ({_budget_text(rec['runs'])} runs x {_budget_text(rec['episodes'])} episodes, "
+                f"seed {rec['seed']})."
+            )
+    return lines + [""]
+
+
 def write_results(
     out: str | os.PathLike,
     *,
@@ -242,15 +394,38 @@ def write_results(
     figures: list[str] = (),
     max_curve_points: int = 10_000,
     preset: str | None = None,
+    presets: Sequence[str] = (),
+    records: str | os.PathLike | None = None,
+    record: bool = False,
+    command: str | None = None,
 ) -> dict:
     """Write ``summary.json``, ``curves.npz`` (``ALGO`` -> ``[runs, episodes]``) and ``report.md``
     into ``out`` atomically, print the recipe's one-line summary (``print_summary``: per algorithm the
     final level +- its 95% half-width and the episode it converged at); returns the summary dict.
-    ``preset``: the recipe's ``--preset`` (``"thesis"`` or ``"library"``), recorded in the summary."""
+    ``preset``: the recipe's ``--preset`` (``"thesis"`` or ``"library"``), recorded in the summary.
+
+    ``records`` (a folder, with ``preset`` and the recipe's ``presets``): ``report.md`` gets the side-by-side
+    table (``render_presets``) of this run and the other presets' recorded full runs
+    (``record_path(records, recipe, p)``). ``record``: this run is a full run of its preset (the recipe
+    decides: no setting changed from the preset), so it is recorded there first (``write_record``, with the
+    date, the commit of ``records``' checkout and ``command``, by default this process's command line)."""
     out = Path(out)
     summary = build_summary(recipe, seed, results, references, max_curve_points)
     if preset is not None:
         summary["preset"] = preset
+    side_by_side = []
+    if records is not None:
+        if preset is None or preset not in presets:
+            raise ValueError(f"preset: with records, must be one of presets {tuple(presets)}, got {preset!r}")
+        if record:
+            command = command or shlex.join(["python", *sys.argv])
+            commit = git_commit(records, exclude=records)
+            rec = run_record(summary, preset=preset, command=command, commit=commit)
+            write_record(record_path(records, recipe, preset), rec)
+        others = {p: read_record(record_path(records, recipe, p)) for p in presets if p != preset}
+        side_by_side = render_presets(summary, preset, presets, others)
+    elif record:
+        raise ValueError("record: needs records (the folder the record goes to)")
     io.write_json(out / "summary.json", summary)
     io.write_npz(out / "curves.npz", **{k: r.curves for k, r in results.items()})
     io.write_text(
@@ -263,6 +438,7 @@ def write_results(
             figures=list(figures),
             what_was_run=what_was_run,
             max_curve_points=max_curve_points,
+            side_by_side=side_by_side,
         ),
     )
     print_summary(

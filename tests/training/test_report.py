@@ -133,3 +133,136 @@ def test_write_results_prints_one_summary_line(tmp_path, capsys):
         want = f"{name} final {r['final_mean']:.4g} +- {r['final_ci95']:.2g} (converged at {r['episodes_to_converge']})"
         assert want in line
     assert line.count(" | ") == len(res) - 1
+
+
+def _full_run(tmp_path, preset, records, res=None, command="python recipes/mc.py --out X"):
+    return report.write_results(
+        tmp_path / preset,
+        recipe="mc",
+        seed=0,
+        results=res or _results(),
+        references={},
+        title="t",
+        what_was_run="r",
+        preset=preset,
+        presets=("thesis", "library"),
+        records=records,
+        record=True,
+        command=command,
+    )
+
+
+def test_a_full_run_is_recorded_and_rendered_in_the_other_presets_report(tmp_path):
+    records = tmp_path / "records"
+    thesis = _full_run(tmp_path, "thesis", records, command="python recipes/mc.py --preset thesis")
+    rec = report.read_record(records / "mc_thesis.json")
+    assert rec["preset"] == "thesis" and rec["command"] == "python recipes/mc.py --preset thesis"
+    assert rec["runs"] == 6 and rec["episodes"] == 300 and rec["commit"]  # "unknown" outside a git checkout
+    for name, r in thesis["results"].items():
+        assert rec["results"][name] == {k: r[k] for k in report.RECORD_RESULT_KEYS}
+    # a library run of 3 runs: its report shows the recorded thesis-settings numbers beside its own
+    lib_res = {k: report.AlgoResult(r.curves[:3] - 1.0, r.metric, r.lower_is_better, r.thesis_final,
+                                    r.thesis_episodes) for k, r in _results().items()}
+    lib = _full_run(tmp_path, "library", records, res=lib_res)
+    md = (tmp_path / "library" / "report.md").read_text()
+    assert rec["date"] in md and "`python recipes/mc.py --preset thesis`" in md
+    for name in lib_res:
+        t, ours = thesis["results"][name], lib["results"][name]
+        row = next(line for line in md.splitlines() if line.startswith(f"| {name} | {_results()[name].thesis_final}"))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[2].startswith(f"{t['final_mean']:.3f} +- {t['final_ci95']:.3f}")  # thesis preset, recorded
+        assert cells[3].startswith(f"{ours['final_mean']:.3f} +- {ours['final_ci95']:.3f}")  # library: this run
+        assert ours["final_mean"] != t["final_mean"]
+    # and the thesis report, rendered again, now finds the library's record
+    report.write_results(tmp_path / "again", recipe="mc", seed=0, results=_results(), references={}, title="t",
+                         what_was_run="r", preset="thesis", presets=("thesis", "library"), records=records)
+    again = (tmp_path / "again" / "report.md").read_text()
+    assert "no full run recorded" not in again and "3 runs x 300 episodes" in again
+
+
+def test_without_a_record_the_column_says_so_and_nothing_is_written(tmp_path):
+    records = tmp_path / "records"
+    report.write_results(tmp_path / "o", recipe="mc", seed=0, results=_results(), references={}, title="t",
+                         what_was_run="r", preset="library", presets=("thesis", "library"), records=records)
+    md = (tmp_path / "o" / "report.md").read_text()
+    assert "thesis preset (the thesis's settings): no full run recorded" in md
+    assert "| gpomdp | 53 (~60000) | not run |" in md
+    assert not records.exists()
+
+
+def test_the_record_write_is_atomic(tmp_path, monkeypatch):
+    records = tmp_path / "records"
+    _full_run(tmp_path, "thesis", records)
+    path = records / "mc_thesis.json"
+    before = path.read_bytes()
+
+    def crash(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(report.io.os, "replace", crash)  # the rename that publishes the new file fails
+    with pytest.raises(OSError, match="disk full"):
+        _full_run(tmp_path, "thesis", records, command="python other")
+    assert path.read_bytes() == before  # the old record is intact
+    assert [p.name for p in records.iterdir()] == ["mc_thesis.json"]  # no temporary file left behind
+
+
+def test_a_malformed_record_or_a_bad_preset_raises(tmp_path):
+    records = tmp_path / "records"
+    records.mkdir()
+    (records / "mc_thesis.json").write_text(json.dumps({"recipe": "mc"}))
+    with pytest.raises(ValueError, match="mc_thesis.json: expected exactly the keys"):
+        report.read_record(records / "mc_thesis.json")
+    with pytest.raises(ValueError, match="preset: with records"):
+        report.write_results(tmp_path / "o", recipe="mc", seed=0, results=_results(), references={}, title="t",
+                             what_was_run="r", preset="fast", presets=("thesis", "library"), records=records)
+    with pytest.raises(ValueError, match="record: needs records"):
+        report.write_results(tmp_path / "o", recipe="mc", seed=0, results=_results(), references={}, title="t",
+                             what_was_run="r", record=True)
+    with pytest.raises(ValueError, match="preset: expected an identifier"):
+        report.record_path(records, "mc", "../x")
+
+
+def test_the_recorded_commit_is_the_checkout_and_says_when_the_tree_differs(tmp_path):
+    import subprocess
+
+    def git(*cmd):
+        return subprocess.run(["git", *cmd], cwd=tmp_path, check=True, capture_output=True, text=True).stdout.strip()
+
+    git("init", "-q")
+    (tmp_path / "code.py").write_text("a = 1\n")
+    (tmp_path / "records").mkdir()
+    (tmp_path / "records" / "mc_thesis.json").write_text("{}\n")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    head = git("rev-parse", "--short=12", "HEAD")
+    records = tmp_path / "records"
+    assert report.git_commit(records, exclude=records) == head
+    (records / "mc_thesis.json").write_text('{"new": 1}\n')  # the run's own record: not a change of the code
+    assert report.git_commit(records, exclude=records) == head
+    (tmp_path / "code.py").write_text("a = 2\n")
+    assert report.git_commit(records, exclude=records) == head + " + uncommitted changes"
+    assert report.git_commit(tmp_path / "elsewhere" / "x") == head + " + uncommitted changes"
+
+
+def test_only_a_preset_run_exactly_counts_as_a_full_run():
+    import dataclasses
+
+    from auv_torchrl.training import cli
+
+    @dataclasses.dataclass
+    class Args:
+        runs: int = 100
+        out: str = "o"
+        quick: bool = False
+        preset: str = "library"
+        alpha: float = 0.1
+        compile: bool = True
+
+    presets = {"thesis": {}, "library": {"alpha": 0.01}}
+
+    def full(*argv):
+        return report.is_full_run(cli.select_preset(cli.apply_preset(cli.parse_args(Args, list(argv)), {}), presets))
+
+    assert full() and full("--preset", "thesis", "--out", "x", "--no-compile")
+    assert not full("--runs", "10") and not full("--alpha", "0.01") and not full("--quick")
+    assert report.is_full_run(Args()) and not report.is_full_run(Args(runs=5))  # built in code
