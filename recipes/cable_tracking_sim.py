@@ -32,7 +32,7 @@ from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.training.cable import barycentric_sub_policies
 from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
-from auv_torchrl.training.report import AlgoResult, write_results
+from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
 
 
@@ -84,6 +84,7 @@ class Args:
 QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
 LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3)  # --preset library: issue 10's changes
 PRESETS = {"thesis": {}, "library": LIBRARY}
+RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
 # the one-line evidence for the LIBRARY changes (issue 10, 20 runs x 1000 episodes, seed 0, last-50 mean)
 EVIDENCE = (
     "ANN: thesis settings -42.5, running-mean baseline alone -22.4 (4 of 20 runs stuck at -49 .. -65), sigma^2 0.3 "
@@ -199,6 +200,9 @@ def main(args: Args) -> dict:
         optimum=("proportional controller", refs["proportional controller"]),
         figures=[str(f) for f in figs],
         preset=args.preset,
+        presets=tuple(PRESETS),
+        records=RECORDS,  # the side-by-side rows of the presets' recorded full runs
+        record=is_full_run(args),
     )
     return summary
 

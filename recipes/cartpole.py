@@ -40,7 +40,7 @@ from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
-from auv_torchrl.training.report import AlgoResult, write_results
+from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
 
 
@@ -110,6 +110,7 @@ class Args:
 QUICK = dict(runs=4, episodes=60, reference_starts=4000, compile=False)
 LIBRARY = dict(nac_gamma=0.995, nac_max_kl=1e-5, start="scaled")  # --preset library: issue 10's changes
 PRESETS = {"thesis": {}, "library": LIBRARY}
+RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
 # the one-line evidence for each LIBRARY change (issue 10's experiments, seed 0), named in the report
 EVIDENCE = {
     "nac_gamma": "NAC's fixed point K_gamma scored on the undiscounted return with the same noise: K_0.95 -6.24, "
@@ -274,6 +275,9 @@ def main(args: Args) -> dict:
         optimum=("LQR optimum", lqr),
         figures=[str(f) for f in figs],
         preset=args.preset,
+        presets=tuple(PRESETS),
+        records=RECORDS,  # the side-by-side rows of the presets' recorded full runs
+        record=is_full_run(args),
     )
     return summary
 

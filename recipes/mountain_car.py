@@ -41,7 +41,7 @@ from auv_torchrl.modules import ANN, PolicyActor, SoftmaxHead
 from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
-from auv_torchrl.training.report import AlgoResult, write_results
+from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
 from auv_torchrl.training.stats import summarize
 from auv_torchrl.value import QLearning, QLearningActor, QLearningLoss
@@ -122,6 +122,7 @@ QUICK = dict(
 )
 LIBRARY = dict(baseline=-1.0, scaled_inputs=True, alpha=0.01)  # --preset library: the variant that learns
 PRESETS = {"thesis": {}, "library": LIBRARY}
+RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
 EVIDENCE = (  # the one-line evidence for the LIBRARY changes (100 runs, seed 0; see the module docstring)
     "at the thesis's settings every run freezes at a random deterministic policy (106-178 steps per run after 5e4 "
     "episodes); with all three 54.6 +- 0.7 steps after 5e4 episodes (thesis ~53 after ~6e4); the baseline or the "
@@ -295,6 +296,9 @@ def main(args: Args) -> dict:
         optimum=("near-optimal", list(refs.values())[-1]),
         figures=[str(f) for f in figs],
         preset=args.preset,
+        presets=tuple(PRESETS),
+        records=RECORDS,  # the side-by-side rows of the presets' recorded full runs
+        record=is_full_run(args),
     )
     return summary
 
