@@ -8,6 +8,12 @@ the thesis's"). Every number comes from the run; the thesis's come from the reci
 algorithm ran the same budget, else ``{ALGO: int}``. ``curve_mean`` is the per-episode mean over
 runs; curves longer than ``max_curve_points`` are stored as the means of equal consecutive bins
 (the bin size is written in ``report.md``; ``curves.npz`` always holds every episode of every run).
+
+Records (issue 10's side-by-side rows): a full run of a recipe's preset (``is_full_run``: the preset exactly,
+not ``--quick``) writes ``records/<recipe>_<preset>.json`` atomically (``run_record``: per algorithm the
+final level, 95% half-width and episodes to converge, with the run's date, commit and command), and every
+report of that recipe shows, per algorithm, the thesis's level, this run's and the other presets' recorded
+levels side by side, each column labelled with the run it comes from (``render_presets``).
 """
 
 from __future__ import annotations
@@ -290,9 +296,7 @@ def git_commit(where: str | os.PathLike, exclude: str | os.PathLike | None = Non
     return head.stdout.strip() + (" + uncommitted changes" if dirty else "")
 
 
-def run_record(
-    summary: dict, *, preset: str, command: str, date: str | None = None, commit: str = "unknown"
-) -> dict:
+def run_record(summary: dict, *, preset: str, command: str, date: str | None = None, commit: str = "unknown") -> dict:
     """What a full run of a preset leaves for the other preset's report: per algorithm its final level, 95%
     half-width and episodes to converge (``summary``'s), with the run's date (UTC, ISO), commit, command,
     budget and seed."""
@@ -368,8 +372,10 @@ def render_presets(
     for p in presets:
         rec = records.get(p)
         if p == preset:
-            lines.append(f"- {label[p]}: this run ({_budget_text(summary['runs'])} runs x "
-                         f"{_budget_text(summary['episodes'])} episodes, seed {summary['seed']}).")
+            lines.append(
+                f"- {label[p]}: this run ({_budget_text(summary['runs'])} runs x "
+                f"{_budget_text(summary['episodes'])} episodes, seed {summary['seed']})."
+            )
         elif rec is None:
             lines.append(f"- {label[p]}: no full run recorded.")
         else:

@@ -132,7 +132,13 @@ def main() -> None:
         # stabilising gains never terminate: episode e ends at batched step 200 e (a falling run ends sooner)
         res = runner.run(until_step=200 * e)
         snaps[e] = policy.K.detach()[:, 0].clone()
-        print(f"episode {e}: {time.perf_counter() - t0:.0f} s", flush=True)
+        J = score_gains(env, snaps[e], a.sigma2, a.eval_episodes, a.seed + 1).reshape(n_cfg, R)
+        ret = res.curves.numpy()[:, e - a.snapshot : e].reshape(n_cfg, R, -1).mean((1, 2))
+        print(
+            f"episode {e}: {time.perf_counter() - t0:.0f} s; mean J(K) / mean return of the last {a.snapshot} "
+            "episodes: " + ", ".join(f"{c} {j:.3f} / {r:.3f}" for c, j, r in zip(a.configs, J.mean(1), ret)),
+            flush=True,
+        )
     res = runner.run()
     wall = time.perf_counter() - t0
     curves = res.curves.numpy()  # [N, episodes]

@@ -98,3 +98,50 @@ def test_cli_help_lists_field_docstrings(capsys, load_recipe):
     with pytest.raises(SystemExit):
         cp.parse_args(cp.Args, ["--help"])
     assert "NAC forgetting factor of z, A, b" in capsys.readouterr().out
+
+
+def test_the_report_shows_the_recorded_thesis_run_beside_this_run_and_a_partial_run_records_nothing(
+    tmp_path, load_recipe, monkeypatch
+):
+    from auv_torchrl.training import report
+
+    cp = load_recipe("cartpole")
+    records = tmp_path / "records"
+    monkeypatch.setattr(cp, "RECORDS", records)
+    thesis_run = {
+        "recipe": "cartpole",
+        "preset": "thesis",
+        "date": "2026-01-02 03:04 UTC",
+        "commit": "abc",
+        "runs": 100,
+        "episodes": 2000,
+        "seed": 0,
+        "command": "python recipes/cartpole.py --preset thesis --out T",
+        "results": {
+            k: {"metric": "return per episode", "final_mean": v, "final_ci95": 0.5, "episodes_to_converge": 9}
+            for k, v in (("gpomdp", -13.25), ("nac", -24.75))
+        },
+    }
+    report.write_record(report.record_path(records, "cartpole", "thesis"), thesis_run)
+    argv = [
+        "--runs",
+        "2",
+        "--episodes",
+        "3",
+        "--out",
+        str(tmp_path / "o"),
+        "--reference-starts",
+        "200",
+        "--no-progress",
+        "--no-compile",
+    ]
+    summary = cp.main(cp.parse_args(cp.Args, argv))
+    md = (tmp_path / "o" / "report.md").read_text()
+    for name, v in (("gpomdp", -13.25), ("nac", -24.75)):
+        ours = summary["results"][name]
+        assert (
+            f"| {name} | {cp.THESIS[name][0]:g} (~{cp.THESIS[name][1]:g}) | {v:.3f} +- 0.500 (converged at 9) | "
+            f"{ours['final_mean']:.3f} +- {ours['final_ci95']:.3f}" in md
+        )
+    assert "2026-01-02 03:04 UTC, commit abc, `python recipes/cartpole.py --preset thesis --out T`" in md
+    assert sorted(p.name for p in records.iterdir()) == ["cartpole_thesis.json"]  # --runs 2: not a full run

@@ -161,8 +161,10 @@ def test_a_full_run_is_recorded_and_rendered_in_the_other_presets_report(tmp_pat
     for name, r in thesis["results"].items():
         assert rec["results"][name] == {k: r[k] for k in report.RECORD_RESULT_KEYS}
     # a library run of 3 runs: its report shows the recorded thesis-settings numbers beside its own
-    lib_res = {k: report.AlgoResult(r.curves[:3] - 1.0, r.metric, r.lower_is_better, r.thesis_final,
-                                    r.thesis_episodes) for k, r in _results().items()}
+    lib_res = {
+        k: report.AlgoResult(r.curves[:3] - 1.0, r.metric, r.lower_is_better, r.thesis_final, r.thesis_episodes)
+        for k, r in _results().items()
+    }
     lib = _full_run(tmp_path, "library", records, res=lib_res)
     md = (tmp_path / "library" / "report.md").read_text()
     assert rec["date"] in md and "`python recipes/mc.py --preset thesis`" in md
@@ -174,16 +176,36 @@ def test_a_full_run_is_recorded_and_rendered_in_the_other_presets_report(tmp_pat
         assert cells[3].startswith(f"{ours['final_mean']:.3f} +- {ours['final_ci95']:.3f}")  # library: this run
         assert ours["final_mean"] != t["final_mean"]
     # and the thesis report, rendered again, now finds the library's record
-    report.write_results(tmp_path / "again", recipe="mc", seed=0, results=_results(), references={}, title="t",
-                         what_was_run="r", preset="thesis", presets=("thesis", "library"), records=records)
+    report.write_results(
+        tmp_path / "again",
+        recipe="mc",
+        seed=0,
+        results=_results(),
+        references={},
+        title="t",
+        what_was_run="r",
+        preset="thesis",
+        presets=("thesis", "library"),
+        records=records,
+    )
     again = (tmp_path / "again" / "report.md").read_text()
     assert "no full run recorded" not in again and "3 runs x 300 episodes" in again
 
 
 def test_without_a_record_the_column_says_so_and_nothing_is_written(tmp_path):
     records = tmp_path / "records"
-    report.write_results(tmp_path / "o", recipe="mc", seed=0, results=_results(), references={}, title="t",
-                         what_was_run="r", preset="library", presets=("thesis", "library"), records=records)
+    report.write_results(
+        tmp_path / "o",
+        recipe="mc",
+        seed=0,
+        results=_results(),
+        references={},
+        title="t",
+        what_was_run="r",
+        preset="library",
+        presets=("thesis", "library"),
+        records=records,
+    )
     md = (tmp_path / "o" / "report.md").read_text()
     assert "thesis preset (the thesis's settings): no full run recorded" in md
     assert "| gpomdp | 53 (~60000) | not run |" in md
@@ -213,11 +235,29 @@ def test_a_malformed_record_or_a_bad_preset_raises(tmp_path):
     with pytest.raises(ValueError, match="mc_thesis.json: expected exactly the keys"):
         report.read_record(records / "mc_thesis.json")
     with pytest.raises(ValueError, match="preset: with records"):
-        report.write_results(tmp_path / "o", recipe="mc", seed=0, results=_results(), references={}, title="t",
-                             what_was_run="r", preset="fast", presets=("thesis", "library"), records=records)
+        report.write_results(
+            tmp_path / "o",
+            recipe="mc",
+            seed=0,
+            results=_results(),
+            references={},
+            title="t",
+            what_was_run="r",
+            preset="fast",
+            presets=("thesis", "library"),
+            records=records,
+        )
     with pytest.raises(ValueError, match="record: needs records"):
-        report.write_results(tmp_path / "o", recipe="mc", seed=0, results=_results(), references={}, title="t",
-                             what_was_run="r", record=True)
+        report.write_results(
+            tmp_path / "o",
+            recipe="mc",
+            seed=0,
+            results=_results(),
+            references={},
+            title="t",
+            what_was_run="r",
+            record=True,
+        )
     with pytest.raises(ValueError, match="preset: expected an identifier"):
         report.record_path(records, "mc", "../x")
 
