@@ -56,6 +56,8 @@ class Args:
     """GPOMDP eligibility decay (6.2.2, 6.2.3)"""
     alpha: float = 0.001
     """GPOMDP learning rate (6.2.2, 6.2.3)"""
+    barycentric_alpha: float = 0.0
+    """GPOMDP learning rate of the barycentric sub-policies; 0: alpha (the thesis: one alpha for both)"""
     preset: str = "library"
     """"library": the thesis's GPOMDP with the changes in LIBRARY (running-mean baseline, sigma^2 0.3);
     "thesis": the thesis's settings (the field defaults). Explicit flags override"""
@@ -108,12 +110,13 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
             args.runs, args.divisions, args.init_bound, init_streams(args.runs, args.seed)
         ),
     }
+    alphas = {"gpomdp_ann": args.alpha, "gpomdp_barycentric": args.barycentric_alpha or args.alpha}
     results, walls, steps = {}, {}, {}
     for name, mean in means.items():
         # a Gaussian policy around the mean (reads "observation"), GPOMDP (Algorithm 4) as a TorchRL loss, SGD(alpha)
         actor = PolicyActor(GaussianHead(mean, args.sigma2))
         loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline, baseline_rate=args.baseline_rate or None)
-        learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
+        learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=alphas[name]))
         runner = BatchedRunner(
             env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile
         )
@@ -144,7 +147,9 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
     else:
         b = f", baseline b = {args.baseline}" if args.baseline else ""
     what = preset + (
-        f"Ran: online GPOMDP (Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}{b}) with Gaussian policies "
+        f"Ran: online GPOMDP (Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}"
+        + (f", barycentric alpha {alphas['gpomdp_barycentric']}" if args.barycentric_alpha else "")
+        + f"{b}) with Gaussian policies "
         f"(sigma^2 {args.sigma2}) around a 4-{args.hidden}-2 tanh ANN without biases and around two "
         f"{args.divisions} x {args.divisions}-cell barycentric sub-policies (sway on (x_g, dx_g/dt), yaw on "
         f"(Theta, dTheta/dt), node values U(-{args.init_bound}, {args.init_bound})), {args.runs} runs x "

@@ -42,24 +42,30 @@ CONFIGS = {
     "base": {},
     "alpha_half": dict(alpha=0.5),
     "alpha_quarter": dict(alpha=0.25),
+    "alpha_x2": dict(alpha=2.0),
+    "alpha_x4": dict(alpha=4.0),
     "alpha_decay": dict(decay=1e5),  # alpha / (1 + n / 1e5), n the run's actor steps (~1 per transition)
     "beta_0.99": dict(beta=0.99),
     "beta_0.999": dict(beta=0.999),
     "beta_1": dict(beta=1.0),
     "lmbda_0.95": dict(lmbda=0.95),
     "lmbda_0.5": dict(lmbda=0.5),
+    "lmbda_1": dict(lmbda=1.0),  # the Monte-Carlo critic: no TD bias from V features that miss the true V
     "gamma_0.99": dict(gamma=0.99),
     "eps_0.25deg": dict(epsilon=math.pi / 720),
 }
 
 
 class ScaledNAC(NACLoss):
-    """``NACLoss`` whose actor step is multiplied per run by ``factor / (1 + actor_steps / decay)``."""
+    """``NACLoss`` whose actor step is multiplied per run by ``factor / (1 + actor_steps / decay)``; the KL cap's
+    alpha (``step_size``) is the run's factor * alpha."""
 
     def __init__(self, *args, factor: torch.Tensor, decay: torch.Tensor, **kwargs):
         super().__init__(*args, **kwargs)
         self.register_buffer("factor", factor.double())
         self.register_buffer("decay", decay.double())
+        if self.max_kl is not None:  # the KL cap on each run's actual step factor * alpha * w (exact without decay)
+            self.step_size = self.step_size * self.factor
 
     def online_gradient(self, tensordict):
         grads = super().online_gradient(tensordict)
