@@ -53,6 +53,10 @@ CONFIGS = {
     "lmbda_1": dict(lmbda=1.0),  # the Monte-Carlo critic: no TD bias from V features that miss the true V
     "gamma_0.99": dict(gamma=0.99),
     "eps_0.25deg": dict(epsilon=math.pi / 720),
+    # at alpha x4 the learner reaches its own fixed point within ~400 episodes: what moves that point
+    "x4_lmbda_0.95": dict(alpha=4.0, lmbda=0.95),
+    "x4_lmbda_1": dict(alpha=4.0, lmbda=1.0),
+    "x4_eps_10deg": dict(alpha=4.0, epsilon=math.pi / 18),
 }
 
 
