@@ -8,7 +8,8 @@
 ``--preset library`` (the default) is the thesis's GPOMDP with two changes (``LIBRARY``), both from
 issue 10's experiment (20 runs x 1000 episodes, one factor at a time, in the report's "what was run"): a
 per-run running-mean reward baseline (b0 = -1, rate 1e-3; eq. 2.24's r - b: with r = -1 on most early
-steps alpha r z is otherwise a random walk) and exploration sigma^2 0.3, for both approximators.
+steps alpha r z is otherwise a random walk) and exploration sigma^2 0.3, for both approximators, and the
+barycentric node values starting at 0 instead of U(-1, 1) (``init_bound``; the ANN's weights are unchanged).
 ``--preset thesis`` is the thesis's settings; explicit flags override either preset's values.
 
 Metric: the discrete reward per episode (6.2.1: 0 in the zone, -1 elsewhere in the image, -10 when
@@ -56,8 +57,6 @@ class Args:
     """GPOMDP eligibility decay (6.2.2, 6.2.3)"""
     alpha: float = 0.001
     """GPOMDP learning rate (6.2.2, 6.2.3)"""
-    barycentric_alpha: float = 0.0
-    """GPOMDP learning rate of the barycentric sub-policies; 0: alpha (the thesis: one alpha for both)"""
     preset: str = "library"
     """"library": the thesis's GPOMDP with the changes in LIBRARY (running-mean baseline, sigma^2 0.3);
     "thesis": the thesis's settings (the field defaults). Explicit flags override"""
@@ -72,7 +71,8 @@ class Args:
     divisions: int = 10
     """barycentric cells per axis (10 x 10 cells, 121 nodes per sub-policy; 6.2.3)"""
     init_bound: float = 1.0
-    """barycentric node values start U(-b, b) ("randomly initialized", 6.2.3)"""
+    """barycentric node values start U(-b, b) ("randomly initialized", 6.2.3); 0: all zero (the library preset: a
+    random field of saturating actions leaves some runs stuck far from the cable)"""
     reference_starts: int = 1000
     """episodes per reference level"""
     compile: bool = True
@@ -84,14 +84,17 @@ class Args:
 
 
 QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
-LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3)  # --preset library: issue 10's changes
+LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3, init_bound=0.0)  # --preset library: issue 10's
 PRESETS = {"thesis": {}, "library": LIBRARY}
 RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
 # the one-line evidence for the LIBRARY changes (issue 10, 20 runs x 1000 episodes, seed 0, last-50 mean)
 EVIDENCE = (
     "ANN: thesis settings -42.5, running-mean baseline alone -22.4 (4 of 20 runs stuck at -49 .. -65), sigma^2 0.3 "
     "alone -31.3, both -10.6 (all 20 runs in -8.9 .. -12.5; the proportional controller -11.84); barycentric: "
-    "-61.8, -32.7, both -17.8 (still rising at 1000 episodes)"
+    "-61.8, -32.7, both -17.8 (still rising at 1000 episodes); barycentric with both, 20 runs x 1000 episodes, mean "
+    "of episodes 951-1000: node values U(-1, 1) -22.3 +- 14.6 (3 of 20 runs >= -13.6), U(0, 0) (a zero start, "
+    "init_bound = 0) -14.2 +- 1.8 (9 of 20), alpha x2 / x3 / x5 -24.5 / -25.1 / -34.8, sigma^2 0.5 -26.8 "
+    "(experiments/issue10/cable_barycentric.py)"
 )
 THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
 
@@ -110,13 +113,12 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
             args.runs, args.divisions, args.init_bound, init_streams(args.runs, args.seed)
         ),
     }
-    alphas = {"gpomdp_ann": args.alpha, "gpomdp_barycentric": args.barycentric_alpha or args.alpha}
     results, walls, steps = {}, {}, {}
     for name, mean in means.items():
         # a Gaussian policy around the mean (reads "observation"), GPOMDP (Algorithm 4) as a TorchRL loss, SGD(alpha)
         actor = PolicyActor(GaussianHead(mean, args.sigma2))
         loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline, baseline_rate=args.baseline_rate or None)
-        learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=alphas[name]))
+        learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
         runner = BatchedRunner(
             env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile
         )
@@ -147,9 +149,7 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
     else:
         b = f", baseline b = {args.baseline}" if args.baseline else ""
     what = preset + (
-        f"Ran: online GPOMDP (Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}"
-        + (f", barycentric alpha {alphas['gpomdp_barycentric']}" if args.barycentric_alpha else "")
-        + f"{b}) with Gaussian policies "
+        f"Ran: online GPOMDP (Algorithm 4, lambda {args.lmbda}, alpha {args.alpha}{b}) with Gaussian policies "
         f"(sigma^2 {args.sigma2}) around a 4-{args.hidden}-2 tanh ANN without biases and around two "
         f"{args.divisions} x {args.divisions}-cell barycentric sub-policies (sway on (x_g, dx_g/dt), yaw on "
         f"(Theta, dTheta/dt), node values U(-{args.init_bound}, {args.init_bound})), {args.runs} runs x "
