@@ -8,7 +8,8 @@
 ``--preset library`` (the default) is the thesis's GPOMDP with two changes (``LIBRARY``), both from
 issue 10's experiment (20 runs x 1000 episodes, one factor at a time, in the report's "what was run"): a
 per-run running-mean reward baseline (b0 = -1, rate 1e-3; eq. 2.24's r - b: with r = -1 on most early
-steps alpha r z is otherwise a random walk) and exploration sigma^2 0.3, for both approximators.
+steps alpha r z is otherwise a random walk) and exploration sigma^2 0.3, for both approximators, and the
+barycentric node values starting at 0 instead of U(-1, 1) (``init_bound``; the ANN's weights are unchanged).
 ``--preset thesis`` is the thesis's settings; explicit flags override either preset's values.
 
 Metric: the discrete reward per episode (6.2.1: 0 in the zone, -1 elsewhere in the image, -10 when
@@ -32,7 +33,7 @@ from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.training.cable import barycentric_sub_policies
 from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
-from auv_torchrl.training.report import AlgoResult, write_results
+from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
 
 
@@ -70,7 +71,8 @@ class Args:
     divisions: int = 10
     """barycentric cells per axis (10 x 10 cells, 121 nodes per sub-policy; 6.2.3)"""
     init_bound: float = 1.0
-    """barycentric node values start U(-b, b) ("randomly initialized", 6.2.3)"""
+    """barycentric node values start U(-b, b) ("randomly initialized", 6.2.3); 0: all zero (the library preset: a
+    random field of saturating actions leaves some runs stuck far from the cable)"""
     reference_starts: int = 1000
     """episodes per reference level"""
     compile: bool = True
@@ -82,13 +84,17 @@ class Args:
 
 
 QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
-LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3)  # --preset library: issue 10's changes
+LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3, init_bound=0.0)  # --preset library: issue 10's
 PRESETS = {"thesis": {}, "library": LIBRARY}
+RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
 # the one-line evidence for the LIBRARY changes (issue 10, 20 runs x 1000 episodes, seed 0, last-50 mean)
 EVIDENCE = (
     "ANN: thesis settings -42.5, running-mean baseline alone -22.4 (4 of 20 runs stuck at -49 .. -65), sigma^2 0.3 "
     "alone -31.3, both -10.6 (all 20 runs in -8.9 .. -12.5; the proportional controller -11.84); barycentric: "
-    "-61.8, -32.7, both -17.8 (still rising at 1000 episodes)"
+    "-61.8, -32.7, both -17.8 (still rising at 1000 episodes); barycentric with both, 20 runs x 1000 episodes, mean "
+    "of episodes 951-1000: node values U(-1, 1) -22.3 +- 14.6 (3 of 20 runs >= -13.6), U(0, 0) (a zero start, "
+    "init_bound = 0) -14.2 +- 1.8 (9 of 20), alpha x2 / x3 / x5 -24.5 / -25.1 / -34.8, sigma^2 0.5 -26.8 "
+    "(experiments/issue10/cable_barycentric.py)"
 )
 THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
 
@@ -199,6 +205,9 @@ def main(args: Args) -> dict:
         optimum=("proportional controller", refs["proportional controller"]),
         figures=[str(f) for f in figs],
         preset=args.preset,
+        presets=tuple(PRESETS),
+        records=RECORDS,  # the side-by-side rows of the presets' recorded full runs
+        record=is_full_run(args),
     )
     return summary
 
