@@ -15,7 +15,15 @@ from auv_torchrl.objectives._base import ACTOR_LOSS, EpisodicLoss, check_reducti
 from auv_torchrl.objectives.keys import as_data, next_key, read
 from auv_torchrl.objectives.scores import actor_parameters, flatten, n_per_run, run_surrogates, scores, unflatten
 
-SOLVERS = ("ridge", "lu")
+SHERMAN_MORRISON = "sherman_morrison"
+SOLVERS = ("ridge", "lu", SHERMAN_MORRISON)
+MAINTAIN_EVERY = 1000
+"""``NACLoss``'s default ``maintain_every``: transitions between refactorisations of the Sherman-Morrison inverse."""
+
+
+def _kept(A, b, inv, tau, good):
+    """``LSTDQ._solve_inverse``'s branch when every run's inverse is valid (``torch.cond`` wants fresh outputs)."""
+    return inv.clone(), good.clone(), tau.clone()
 
 
 def _power_of_two_scale(m: torch.Tensor) -> torch.Tensor:
@@ -38,8 +46,8 @@ class LSTDQ(nn.Module):
 
     ``solver``: how [v, w] = A^-1 b is computed, in float64.
 
-    - ``"lu"`` (default): A^-1 b (eq. 2.51 as written) by LU with partial pivoting after exact power-of-two
-      row and column equilibration; exact to ~cond(A) * 1e-16. Where A is numerically singular
+    - ``"lu"`` (default): A^-1 b (eq. 2.51 as written) by a batched LU every step, O(D^3), with partial
+      pivoting after exact power-of-two row and column equilibration; exact to ~cond(A) * 1e-16. Where A is numerically singular
       (equilibrated pivots below ``rcond`` times the largest, e.g. before D transitions, or A = 0)
       tau = 0, so the angle test holds the actor.
     - ``"ridge"`` (the solve of the first experiments, kept to reproduce them): Tikhonov-regularised least squares,
@@ -48,6 +56,19 @@ class LSTDQ(nn.Module):
       well below 1 / ridge. The cart-pole's A (11 quadratic features of states ~0.05 beside the
       constant 1) has cond ~1e8: there the ridge dominates, v comes out ~10x too small and w is
       wrong in direction (tests/objectives/test_nac.py, 4-D truth).
+    - ``"sherman_morrison"``: A^-1 b in O(D^2) per step from a kept inverse A^-1 per run (float64): each
+      A <- A + z d^T of eq. 2.51 (d = phi_hat - gamma phi_tilde) updates it by the Sherman-Morrison formula,
+      the forgetting A <- beta A of eq. 2.53 by A^-1 <- A^-1 / beta, and tau = A^-1 b takes one step of
+      iterative refinement against A (still accumulated exactly as above), so w carries the inverse's
+      rounding only squared. A run's inverse is refactorised from A by the ``"lu"`` factorisation when it
+      is not valid (A numerically singular so far: until then tau is the ``"lu"`` solve's, 0), when an
+      update's denominator 1 + d^T A^-1 z is tiny relative to its terms (``sm_rtol``), or when the
+      refinement's correction exceeds ``sm_drift`` |tau| (rounding has grown): inside the step's graph,
+      by ``torch.cond``, so those O(D^3) steps are the rare ones. ``refactorise()`` redoes every run's
+      inverse (``NACLoss.maintain``, every ``maintain_every`` transitions). Buffers ``A_inv``, ``inv_ok``,
+      ``refactors`` (in-step refactorisations per run) and ``since_refactorise`` (transitions since
+      ``refactorise()``) are in the state_dict; a checkpoint of another solver loads (the inverse is then
+      rebuilt from A at the next solve), and this one's loads into another solver.
 
     z, A, b, w_prev are buffers (state_dict), float64 by default (``dtype``): with cond(A) ~1e8,
     float32 statistics already cost ~1e-3 of w in the LU solve (cart-pole, K = K*/2).
@@ -67,6 +88,8 @@ class LSTDQ(nn.Module):
         dtype: torch.dtype = torch.float64,
         solver: str = "lu",
         rcond: float = 1e-12,
+        sm_rtol: float = 1e-6,
+        sm_drift: float = 1e-6,
     ):
         super().__init__()
         if solver not in SOLVERS:
@@ -91,10 +114,64 @@ class LSTDQ(nn.Module):
         self.register_buffer("A", torch.zeros(*B, D, D, dtype=dtype))
         self.register_buffer("b", torch.zeros(*B, D, dtype=dtype))
         self.register_buffer("w_prev", torch.zeros(*B, int(lag), self.n_actor, dtype=dtype))
+        self.sm_rtol = float(sm_rtol)
+        if not 0 < self.sm_rtol < 1:
+            raise ValueError(f"sm_rtol: must be in (0, 1), got {sm_rtol}")
+        self.sm_drift = float(sm_drift)
+        if not 0 < self.sm_drift < 1:
+            raise ValueError(f"sm_drift: must be in (0, 1), got {sm_drift}")
+        if solver == SHERMAN_MORRISON:
+            self.register_buffer("A_inv", torch.zeros(*B, D, D, dtype=torch.float64))
+            self.register_buffer("inv_ok", torch.zeros(B, dtype=torch.bool))
+            self.register_buffer("refactors", torch.zeros(B, dtype=torch.long))  # in-step refactorisations, per run
+            self.register_buffer("since_refactorise", torch.zeros((), dtype=torch.long))  # updates since refactorise()
+
+    def _sm_state(self) -> tuple[torch.Tensor, ...]:
+        return tuple(getattr(self, name) for name in self._SM_BUFFERS) if self.solver == SHERMAN_MORRISON else ()
 
     def reset(self) -> None:
-        for t in (self.z, self.A, self.b, self.w_prev):
+        for t in (self.z, self.A, self.b, self.w_prev, *self._sm_state()):
             t.zero_()
+
+    _SM_BUFFERS = ("A_inv", "inv_ok", "refactors", "since_refactorise")
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        """The Sherman-Morrison buffers are derived from A: a learner of another solver drops them, one missing
+        them (a ``"lu"`` checkpoint) starts with an invalid inverse, which its next solve rebuilds from A."""
+        saved = [prefix + name for name in self._SM_BUFFERS if prefix + name in state_dict]
+        if self.solver != SHERMAN_MORRISON:
+            for key in saved:
+                state_dict.pop(key)
+        elif not saved and prefix + "A" in state_dict:
+            for name in self._SM_BUFFERS:
+                state_dict[prefix + name] = torch.zeros_like(getattr(self, name))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def refactorise(self) -> None:
+        """Sherman-Morrison: A^-1 afresh from A (equilibrated LU, O(D^3)), dropping the rounding the rank-one
+        updates have accumulated; where A is numerically singular the solve gives 0 as ``"lu"``'s does. Call it
+        after writing A directly; ``NACLoss.maintain`` calls it every ``maintain_every`` transitions."""
+        if self.solver != SHERMAN_MORRISON:
+            return
+        inv, ok = self._lu_inverse(*self._factor(self.A.to(torch.float64)))
+        self.A_inv.copy_(inv)
+        self.inv_ok.copy_(ok)
+        self.since_refactorise.zero_()
+
+    def _rank_one(self, z: torch.Tensor, d: torch.Tensor) -> None:
+        """A^-1 <- (A + z d^T)^-1 = A^-1 - A^-1 z d^T A^-1 / (1 + d^T A^-1 z) (Sherman-Morrison), O(D^2) per run.
+        Where the denominator is tiny relative to its terms, |1 + s| <= sm_rtol (1 + |s|) with s = d^T A^-1 z
+        (A + z d^T nearly singular: the update would amplify rounding), the inverse is marked invalid instead
+        and ``solve`` refactorises it from the updated A."""
+        Ai = self.A_inv
+        u = (Ai @ z.unsqueeze(-1)).squeeze(-1)
+        v = (d.unsqueeze(-2) @ Ai).squeeze(-2)
+        s = (d * u).sum(-1)
+        den = 1.0 + s
+        ok = self.inv_ok & (den.abs() > self.sm_rtol * (1.0 + s.abs())) & torch.isfinite(den)
+        Ai.sub_(u.unsqueeze(-1) * (v / torch.where(ok, den, 1.0).unsqueeze(-1)).unsqueeze(-2))
+        self.inv_ok.copy_(ok)
+        self.since_refactorise.add_(1)
 
     def accumulate(self, phi, phi_next, score, reward, terminal, start) -> None:
         """Eqs. 2.49-2.51 for one transition per run: phi, phi_next ``[*B, n_critic]``, score ``[*B, n_actor]``,
@@ -114,25 +191,82 @@ class LSTDQ(nn.Module):
         phi_hat = torch.cat([phi, score], -1).to(dt)
         phi_tilde = torch.cat([phi_next.masked_fill(terminal.unsqueeze(-1), 0.0), torch.zeros_like(score)], -1).to(dt)
         self.z.mul_(self.lmbda).masked_fill_(start.unsqueeze(-1), 0.0).add_(phi_hat)
-        self.A.add_(self.z.unsqueeze(-1) * (phi_hat - self.gamma * phi_tilde).unsqueeze(-2))
+        d = phi_hat - self.gamma * phi_tilde
+        self.A.add_(self.z.unsqueeze(-1) * d.unsqueeze(-2))
         self.b.add_(self.z * reward.to(dt).unsqueeze(-1))
+        if self.solver == SHERMAN_MORRISON:
+            self._rank_one(self.z.to(torch.float64), d.to(torch.float64))
 
     def solve(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(v ``[*B, n_critic]``, w ``[*B, n_actor]``) solving A [v, w] = b (``solver``)."""
-        tau = self._solve_lu() if self.solver == "lu" else self._solve_ridge()
+        solve = {"lu": self._solve_lu, "ridge": self._solve_ridge, SHERMAN_MORRISON: self._solve_inverse}
+        tau = solve[self.solver]()
         return tau[..., : self.n_critic], tau[..., self.n_critic :]
 
-    def _solve_lu(self) -> torch.Tensor:
+    def _solve_inverse(self) -> torch.Tensor:
+        """tau = A^-1 b from the kept inverse plus one step of iterative refinement against the exact A,
+        tau += A^-1 (b - A tau) (both O(D^2)): an inverse off by E = A^-1 A - I enters tau as ~E^2. The runs whose
+        inverse is invalid (before A is nonsingular, after a tiny Sherman-Morrison denominator) or has drifted
+        (correction |A^-1 (b - A tau)| > sm_drift |tau|) are refactorised from A (``_refactored``) in the same
+        graph: ``torch.cond`` runs that O(D^3) branch only on the steps where some run needs it."""
         A, b = self.A.to(torch.float64), self.b.to(torch.float64)
+        Ai = self.A_inv
+        tau = (Ai @ b.unsqueeze(-1)).squeeze(-1)
+        delta = (Ai @ (b - (A @ tau.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)).squeeze(-1)
+        tau = tau + delta
+        good = self.inv_ok & torch.isfinite(tau).all(-1) & (delta.norm(dim=-1) <= self.sm_drift * tau.norm(dim=-1))
+        operands = (A, b, Ai, tau, good)
+        if torch.compiler.is_compiling():
+            inv, ok, tau = torch.cond(good.all(), _kept, self._refactored, operands)
+        else:  # eager: the same choice on the host
+            inv, ok, tau = _kept(*operands) if bool(good.all()) else self._refactored(*operands)
+        self.refactors.add_(~good)
+        self.A_inv.copy_(inv)
+        self.inv_ok.copy_(ok)
+        return tau.to(self.z.dtype)
+
+    def _refactored(self, A, b, inv, tau, good):
+        """(A^-1, valid, tau) with the runs not ``good`` refactorised: their inverse afresh from A, their tau the
+        ``"lu"`` solve's (0 where A is numerically singular, as there)."""
+        LU, pivots, row, col, nonsingular = self._factor(A)
+        y, solved = self._lu_solution(LU, pivots, row, col, nonsingular, b)
+        fresh, inverted = self._lu_inverse(LU, pivots, row, col, nonsingular)
+        keep = good.unsqueeze(-1)
+        return (
+            torch.where(keep.unsqueeze(-1), inv, fresh),
+            good | (solved & inverted),
+            torch.where(keep, tau, y),
+        )
+
+    def _factor(self, A: torch.Tensor):
+        """Equilibrated LU of A (float64): (LU, pivots, row, col, nonsingular) with R A C = P L U for the exact
+        power-of-two scalings R = diag(row), C = diag(col); nonsingular where every pivot exceeds ``rcond``
+        times the largest."""
         row = _power_of_two_scale(A.abs().amax(-1))
         A = A * row.unsqueeze(-1)
         col = _power_of_two_scale(A.abs().amax(-2))
         A = A * col.unsqueeze(-2)
         LU, pivots, _ = torch.linalg.lu_factor_ex(A)
         u = LU.diagonal(dim1=-2, dim2=-1).abs()
-        y = torch.linalg.lu_solve(LU, pivots, (b * row).unsqueeze(-1)).squeeze(-1)
-        ok = (u.amin(-1) > self.rcond * u.amax(-1)) & torch.isfinite(y).all(-1)
-        return torch.where(ok.unsqueeze(-1), y * col, torch.zeros_like(y)).to(self.z.dtype)
+        return LU, pivots, row, col, u.amin(-1) > self.rcond * u.amax(-1)
+
+    @staticmethod
+    def _lu_solution(LU, pivots, row, col, nonsingular, b) -> tuple[torch.Tensor, torch.Tensor]:
+        """(A^-1 b = C (R A C)^-1 R b, ok), 0 where not ok (A numerically singular or the solution not finite)."""
+        y = torch.linalg.lu_solve(LU, pivots, (b * row).unsqueeze(-1)).squeeze(-1) * col
+        ok = nonsingular & torch.isfinite(y).all(-1)
+        return torch.where(ok.unsqueeze(-1), y, torch.zeros_like(y)), ok
+
+    @staticmethod
+    def _lu_inverse(LU, pivots, row, col, nonsingular) -> tuple[torch.Tensor, torch.Tensor]:
+        """(A^-1 = C (R A C)^-1 R, ok), 0 where not ok."""
+        inv = torch.linalg.lu_solve(LU, pivots, torch.diag_embed(row)) * col.unsqueeze(-1)
+        ok = nonsingular & torch.isfinite(inv).flatten(-2).all(-1)
+        return torch.where(ok[..., None, None], inv, torch.zeros_like(inv)), ok
+
+    def _solve_lu(self) -> torch.Tensor:
+        y, _ = self._lu_solution(*self._factor(self.A.to(torch.float64)), self.b.to(torch.float64))
+        return y.to(self.z.dtype)
 
     def _solve_ridge(self) -> torch.Tensor:
         A, b = self.A.to(torch.float64), self.b.to(torch.float64)
@@ -143,20 +277,26 @@ class LSTDQ(nn.Module):
         return torch.cholesky_solve((A.mT @ b.unsqueeze(-1)), L).squeeze(-1).to(self.z.dtype)
 
     def gate(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(angle(w, w_{t-lag}), stepped = angle <= epsilon); forgets z, A, b by beta where stepped (2.53)
-        and pushes w into ``w_prev``. An all-zero w or w_{t-lag} has angle pi and never steps."""
+        """(angle(w, w_{t-lag}), stepped = angle <= epsilon); ``forget`` where stepped (2.53) and pushes w into
+        ``w_prev``. An all-zero w or w_{t-lag} has angle pi and never steps."""
         old = self.w_prev[..., 0, :]
         nw, np_ = w.norm(dim=-1), old.norm(dim=-1)
         cos = (w * old).sum(-1) / (nw * np_).clamp_min(torch.finfo(w.dtype).tiny)
         valid = (nw > 0) & (np_ > 0)
         angle = torch.where(valid, cos.clamp(-1, 1).acos(), torch.full_like(cos, math.pi))
         stepped = valid & (angle <= self.epsilon)
+        self.forget(stepped)
+        self.w_prev.copy_(torch.cat([self.w_prev[..., 1:, :], w.unsqueeze(-2).to(self.w_prev)], -2))
+        return angle, stepped
+
+    def forget(self, stepped: torch.Tensor) -> None:
+        """Eq. 2.53 where ``stepped [*B]``: z, A, b <- beta z, beta A, beta b (and A^-1 <- A^-1 / beta)."""
         forget = torch.where(stepped, self.beta, 1.0).to(self.z.dtype)
         self.z.mul_(forget.unsqueeze(-1))
         self.A.mul_(forget[..., None, None])
         self.b.mul_(forget.unsqueeze(-1))
-        self.w_prev.copy_(torch.cat([self.w_prev[..., 1:, :], w.unsqueeze(-2).to(self.w_prev)], -2))
-        return angle, stepped
+        if self.solver == SHERMAN_MORRISON:  # (beta A)^-1 = A^-1 / beta
+            self.A_inv.div_(forget[..., None, None].to(self.A_inv))
 
     def step(self, phi, phi_next, score, reward, terminal, start) -> dict[str, torch.Tensor]:
         """Algorithm 10's critic for one transition per run: accumulate, solve, gate. Returns v, w, angle, stepped."""
@@ -203,7 +343,11 @@ class NACLoss(EpisodicLoss):
         lmbda, gamma, beta, epsilon: 0.8, 0.95, 0.9, pi/180 in 6.3.3 and 6.4.2.
         ridge: relative Tikhonov weight of the solve (``LSTDQ``).
         lag: compare w with the solution ``lag`` transitions earlier (1: consecutive, 3.5).
-        solver: ``LSTDQ``'s (``"lu"``, A^-1 b, by default; ``"ridge"`` reproduces the first, biased experiments).
+        solver: ``LSTDQ``'s: ``"lu"`` (A^-1 b by LU, O(D^3) per step, default), ``"sherman_morrison"`` (the same
+            A^-1 b from a rank-one-updated inverse, O(D^2) per step), ``"ridge"`` (the first, biased experiments).
+        maintain_every: the ``"sherman_morrison"`` critic's periodic refactorisation, every this many transitions
+            (``maintain()``; ``None``: only the in-step ones, on a tiny denominator or drift). The attribute
+            is ``None`` for the other solvers, which need no upkeep.
         reduction: ``"sum"`` (the thesis's step, default), ``"mean"`` or ``"none"`` (per transition).
         max_kl: a KL trust region on the actor step (a safeguard against runaway from an ill-conditioned
             A^-1 b; not in the thesis, off by default). F = running mean of score score^T per run (the Fisher
@@ -257,6 +401,7 @@ class NACLoss(EpisodicLoss):
         ridge: float = 1e-10,
         lag: int = 1,
         solver: str = "lu",
+        maintain_every: int | None = MAINTAIN_EVERY,
         reduction: str = "sum",
         max_kl: float | None = None,
         fisher_rate: float = 1e-3,
@@ -285,6 +430,9 @@ class NACLoss(EpisodicLoss):
             lag,
             solver=solver,
         )
+        if maintain_every is not None and int(maintain_every) < 1:
+            raise ValueError(f"maintain_every: must be >= 1 transitions or None, got {maintain_every}")
+        self.maintain_every = int(maintain_every) if maintain_every is not None and solver == SHERMAN_MORRISON else None
         self._forget_envs()
         self._init_trust_region(max_kl, fisher_rate, step_size)
 
@@ -341,6 +489,18 @@ class NACLoss(EpisodicLoss):
             if saved is not None:
                 setattr(self, name, torch.zeros_like(saved))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def maintain(self) -> None:
+        """Periodic upkeep outside the step's graph, for whoever drives ``online_gradient``: every
+        ``maintain_every`` transitions (``None``: never needed) call ``loss.maintain()`` eagerly, e.g. a batched
+        runner every ``maintain_every`` batched steps. For the ``"sherman_morrison"`` critic it refactorises
+        every run's A^-1 from A (``LSTDQ.refactorise``), so the rank-one updates' rounding cannot accumulate
+        past that many transitions; for the other solvers it does nothing. ``forward`` calls it itself."""
+        self.lstdq.refactorise()
+
+    def _maybe_maintain(self) -> None:
+        if self.maintain_every is not None and int(self.lstdq.since_refactorise) >= self.maintain_every:
+            self.maintain()
 
     def reset(self) -> None:
         """Forget the critic's statistics, the episode state and the envs followed (a fresh learner with the same
@@ -417,6 +577,7 @@ class NACLoss(EpisodicLoss):
                 self.lstdq.z.copy_(self.env_z[e])
                 self.episode_ended.copy_(self.env_ended[e])
                 out = self._transition(td, params)
+                self._maybe_maintain()
                 self.env_z.mul_(torch.where(out["stepped"], self.lstdq.beta, 1.0).to(self.env_z))  # 2.53, all envs
                 self.env_z[e] = self.lstdq.z
                 self.env_ended[e] = self.episode_ended
@@ -453,7 +614,10 @@ class NACLoss(EpisodicLoss):
                 return torch.stack([torch.stack([o[key] for o in row]) for row in grid], -1)
         else:
             steps = tensordict.unbind(nR) if timed else (tensordict,)
-            outs = [self._transition(td, params) for td in steps]
+            outs = []
+            for td in steps:
+                outs.append(self._transition(td, params))
+                self._maybe_maintain()
 
             def stack(key):  # [*R, T], or [*R] for one transition
                 x = torch.stack([o[key] for o in outs], -1)
