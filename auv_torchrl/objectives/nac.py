@@ -22,8 +22,19 @@ MAINTAIN_EVERY = 1000
 
 
 def _kept(A, b, inv, tau, good):
-    """``LSTDQ._solve_inverse``'s branch when every run's inverse is valid (``torch.cond`` wants fresh outputs)."""
-    return inv.clone(), good.clone(), tau.clone()
+    """``LSTDQ._solve_inverse``'s branch when every run's inverse is valid: no fresh inverse (an unread placeholder;
+    ``torch.cond`` wants outputs that alias no input)."""
+    return torch.empty_like(inv), good.clone(), tau.clone()
+
+
+def _matvec(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """M x for batches of matrices ``[..., D, D]`` and vectors ``[..., D]``, as a two-row BLAS bmm (x^T M^T, the row
+    repeated): inductor lowers a one-vector batched product to a generated loop over the rows, several times slower
+    at D = 15."""
+    lead = M.shape[:-2]
+    Mf = M.reshape(-1, *M.shape[-2:])
+    xf = x.reshape(-1, 1, x.shape[-1])
+    return torch.bmm(torch.cat([xf, xf], -2), Mf.mT)[:, 0].reshape(*lead, M.shape[-2])  # (M x)^T = x^T M^T
 
 
 def _power_of_two_scale(m: torch.Tensor) -> torch.Tensor:
@@ -47,9 +58,9 @@ class LSTDQ(nn.Module):
     ``solver``: how [v, w] = A^-1 b is computed, in float64.
 
     - ``"lu"`` (default): A^-1 b (eq. 2.51 as written) by a batched LU every step, O(D^3), with partial
-      pivoting after exact power-of-two row and column equilibration; exact to ~cond(A) * 1e-16. Where A is numerically singular
-      (equilibrated pivots below ``rcond`` times the largest, e.g. before D transitions, or A = 0)
-      tau = 0, so the angle test holds the actor.
+      pivoting after exact power-of-two row and column equilibration; exact to ~cond(A) * 1e-16. Where A is
+      numerically singular (equilibrated pivots below ``rcond`` times the largest, e.g. before D transitions,
+      or A = 0) tau = 0, so the angle test holds the actor.
     - ``"ridge"`` (the solve of the first experiments, kept to reproduce them): Tikhonov-regularised least squares,
       min |A tau - b|^2 + rho |tau|^2 with rho = ridge * |A|_F^2 / D (+ a float64 tiny), by Cholesky of
       A^T A + rho I: finite for any finite A (tau = 0 when A = 0), but A^-1 b only when cond(A)^2 is
@@ -89,7 +100,7 @@ class LSTDQ(nn.Module):
         solver: str = "lu",
         rcond: float = 1e-12,
         sm_rtol: float = 1e-6,
-        sm_drift: float = 1e-6,
+        sm_drift: float = 1e-4,
     ):
         super().__init__()
         if solver not in SOLVERS:
@@ -164,8 +175,8 @@ class LSTDQ(nn.Module):
         (A + z d^T nearly singular: the update would amplify rounding), the inverse is marked invalid instead
         and ``solve`` refactorises it from the updated A."""
         Ai = self.A_inv
-        u = (Ai @ z.unsqueeze(-1)).squeeze(-1)
-        v = (d.unsqueeze(-2) @ Ai).squeeze(-2)
+        u = _matvec(Ai, z)
+        v = _matvec(Ai.mT, d)
         s = (d * u).sum(-1)
         den = 1.0 + s
         ok = self.inv_ok & (den.abs() > self.sm_rtol * (1.0 + s.abs())) & torch.isfinite(den)
@@ -211,32 +222,30 @@ class LSTDQ(nn.Module):
         graph: ``torch.cond`` runs that O(D^3) branch only on the steps where some run needs it."""
         A, b = self.A.to(torch.float64), self.b.to(torch.float64)
         Ai = self.A_inv
-        tau = (Ai @ b.unsqueeze(-1)).squeeze(-1)
-        delta = (Ai @ (b - (A @ tau.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)).squeeze(-1)
+        tau = _matvec(Ai, b)
+        delta = _matvec(Ai, b - _matvec(A, tau))
         tau = tau + delta
         good = self.inv_ok & torch.isfinite(tau).all(-1) & (delta.norm(dim=-1) <= self.sm_drift * tau.norm(dim=-1))
         operands = (A, b, Ai, tau, good)
         if torch.compiler.is_compiling():
-            inv, ok, tau = torch.cond(good.all(), _kept, self._refactored, operands)
-        else:  # eager: the same choice on the host
-            inv, ok, tau = _kept(*operands) if bool(good.all()) else self._refactored(*operands)
+            fresh, ok, tau = torch.cond(good.all(), _kept, self._refactored, operands)
+            self.A_inv.copy_(torch.where(good[..., None, None], Ai, fresh))
+        elif not bool(good.all()):  # eager: the same choice on the host
+            fresh, ok, tau = self._refactored(*operands)
+            self.A_inv.copy_(torch.where(good[..., None, None], Ai, fresh))
+        else:
+            ok = good
         self.refactors.add_(~good)
-        self.A_inv.copy_(inv)
         self.inv_ok.copy_(ok)
         return tau.to(self.z.dtype)
 
     def _refactored(self, A, b, inv, tau, good):
-        """(A^-1, valid, tau) with the runs not ``good`` refactorised: their inverse afresh from A, their tau the
-        ``"lu"`` solve's (0 where A is numerically singular, as there)."""
+        """(fresh A^-1, valid, tau): every run's inverse afresh from A (used where not ``good``), the runs not
+        ``good`` with the ``"lu"`` solve's tau (0 where A is numerically singular, as there)."""
         LU, pivots, row, col, nonsingular = self._factor(A)
         y, solved = self._lu_solution(LU, pivots, row, col, nonsingular, b)
         fresh, inverted = self._lu_inverse(LU, pivots, row, col, nonsingular)
-        keep = good.unsqueeze(-1)
-        return (
-            torch.where(keep.unsqueeze(-1), inv, fresh),
-            good | (solved & inverted),
-            torch.where(keep, tau, y),
-        )
+        return fresh.contiguous(), good | (solved & inverted), torch.where(good.unsqueeze(-1), tau, y)
 
     def _factor(self, A: torch.Tensor):
         """Equilibrated LU of A (float64): (LU, pivots, row, col, nonsingular) with R A C = P L U for the exact
