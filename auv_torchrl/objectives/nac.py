@@ -72,7 +72,7 @@ class LSTDQ(nn.Module):
       the forgetting A <- beta A of eq. 2.53 by A^-1 <- A^-1 / beta, and tau = A^-1 b takes one step of
       iterative refinement against A (still accumulated exactly as above), so w carries the inverse's
       rounding only squared. A run's inverse is refactorised from A by the ``"lu"`` factorisation when it
-      is not valid (A numerically singular so far: until then tau is the ``"lu"`` solve's, 0), when an
+      is not valid (A numerically singular so far; until it is not, tau is the ``"lu"`` solve's), when an
       update's denominator 1 + d^T A^-1 z is tiny relative to its terms (``sm_rtol``), or when the
       refinement's correction exceeds ``sm_drift`` |tau| (rounding has grown): inside the step's graph,
       by ``torch.cond``, so those O(D^3) steps are the rare ones. ``refactorise()`` redoes every run's
