@@ -72,6 +72,7 @@ def transitions(n: int, D: int, count: int):
 def step_times(n: int, D: int, steps: int, repeats: int, warm: int) -> dict:
     """Best microseconds per LSTDQ step, {solver: {mode: us}}, and the Sherman-Morrison refactorisations during
     the timed steps (run-steps that took the O(D^3) branch)."""
+    torch._dynamo.reset()  # each cell compiles fresh graphs (dynamo's recompile limit counts per code object)
     n_critic = {15: 11, 6: 4}[D]
     data = transitions(n, D, warm + POOL)
     cores = {
@@ -105,6 +106,7 @@ def step_times(n: int, D: int, steps: int, repeats: int, warm: int) -> dict:
 def runner_rate(solver: str, n: int, steps: int, repeats: int) -> tuple[float, float]:
     """NAC cart-pole run-steps/s through the compiled BatchedRunner (benchmarks/training.py's learner) and the
     warm-up (first block of steps, compilation included) in seconds."""
+    torch._dynamo.reset()
     actor = PolicyActor(LinearGaussian(4, 1, batch_shape=(n,), streams=init_streams(n, 0)))
     loss = NACLoss(actor, QuadraticFeatures(4), lmbda=0.8, gamma=0.95, beta=0.9, epsilon=math.pi / 180, solver=solver)
     runner = BatchedRunner(
