@@ -57,7 +57,7 @@ class LSTDQ(nn.Module):
 
     ``solver``: how [v, w] = A^-1 b is computed, in float64.
 
-    - ``"lu"`` (default): A^-1 b (eq. 2.51 as written) by a batched LU every step, O(D^3), with partial
+    - ``"lu"`` (LSTDQ's default): A^-1 b (eq. 2.51 as written) by a batched LU every step, O(D^3), with partial
       pivoting after exact power-of-two row and column equilibration; exact to ~cond(A) * 1e-16. Where A is
       numerically singular (equilibrated pivots below ``rcond`` times the largest, e.g. before D transitions,
       or A = 0) tau = 0, so the angle test holds the actor.
@@ -352,8 +352,8 @@ class NACLoss(EpisodicLoss):
         lmbda, gamma, beta, epsilon: 0.8, 0.95, 0.9, pi/180 in 6.3.3 and 6.4.2.
         ridge: relative Tikhonov weight of the solve (``LSTDQ``).
         lag: compare w with the solution ``lag`` transitions earlier (1: consecutive, 3.5).
-        solver: ``LSTDQ``'s: ``"lu"`` (A^-1 b by LU, O(D^3) per step, default), ``"sherman_morrison"`` (the same
-            A^-1 b from a rank-one-updated inverse, O(D^2) per step), ``"ridge"`` (the first, biased experiments).
+        solver: ``LSTDQ``'s: ``"sherman_morrison"`` (default: A^-1 b from a rank-one-updated inverse, O(D^2) per
+            step), ``"lu"`` (the same A^-1 b by LU, O(D^3) per step), ``"ridge"`` (the first, biased experiments).
         maintain_every: the ``"sherman_morrison"`` critic's periodic refactorisation, every this many transitions
             (``maintain()``; ``None``: only the in-step ones, on a tiny denominator or drift). The attribute
             is ``None`` for the other solvers, which need no upkeep.
@@ -409,7 +409,7 @@ class NACLoss(EpisodicLoss):
         epsilon: float = math.pi / 180,
         ridge: float = 1e-10,
         lag: int = 1,
-        solver: str = "lu",
+        solver: str = SHERMAN_MORRISON,
         maintain_every: int | None = MAINTAIN_EVERY,
         reduction: str = "sum",
         max_kl: float | None = None,
