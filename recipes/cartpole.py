@@ -13,8 +13,9 @@ preset's law about half the runs start falling and learn to fall sooner). GPOMDP
 ``--preset thesis`` is the thesis's settings; explicit flags override either preset's values.
 
 Both learn the linear Gaussian policy N(a | K x, 0.1) (6.3.2) online, one update per transition;
-NAC's critic is the 11 quadratic features (6.3.3), solved as A^-1 b by LU (``--nac-solver``: the
-regularised normal equations of earlier runs are biased at the cart-pole's cond(A) ~1e8). Metric:
+NAC's critic is the 11 quadratic features (6.3.3), [v, w] = A^-1 b with A^-1 kept by Sherman-Morrison
+updates (``--nac-solver``: "lu" solves A afresh each step, same numbers to rounding; the regularised
+normal equations of earlier runs are biased at the cart-pole's cond(A) ~1e8). Metric:
 return per episode (higher is better).
 Figures like 40 (GPOMDP), 41 (NAC) and 42 (both), with the discrete-LQR optimum of the same env
 and start law (``auv_torchrl.envs.references``).
@@ -94,8 +95,9 @@ class Args:
     (the thesis)"""
     nac_fisher_rate: float = 1e-3
     """NAC KL trust region: rate of the running Fisher estimate F (exact mean of the first 1 / rate transitions)"""
-    nac_solver: str = "lu"
-    """NAC critic solve: "lu" is [v, w] = A^-1 b (eq. 2.51); "ridge" the regularised normal equations of
+    nac_solver: str = "sherman_morrison"
+    """NAC critic solve of [v, w] = A^-1 b (eq. 2.51): "sherman_morrison" keeps A^-1 by rank-one updates
+    (O(D^2) per step), "lu" refactorises A every step (O(D^3)); "ridge" the regularised normal equations of
     the earlier runs, which the cart-pole's cond(A) ~1e8 biases (v ~10x small, w wrong in direction)"""
     reference_starts: int = 100_000
     """Monte-Carlo starts for the LQR reference return"""
