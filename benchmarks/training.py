@@ -96,14 +96,14 @@ def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1) -> B
     loss = (
         GPOMDPLoss(actor, lmbda=0.9)
         if case == "gpomdp/cartpole"
-        else NACLoss(  # gamma 0.995 and the KL trust region of the library preset, LU solve
+        else NACLoss(  # the library preset: gamma 0.995, the KL trust region, the Sherman-Morrison solve
             actor,
             QuadraticFeatures(4),
             lmbda=0.8,
             gamma=0.995,
             beta=0.9,
             epsilon=math.pi / 180,
-            solver="lu",
+            solver="sherman_morrison",
             max_kl=1e-5,
             fisher_rate=1e-3,
             step_size=0.01,
