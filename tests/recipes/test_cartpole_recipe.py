@@ -58,7 +58,8 @@ def test_tiny_run_writes_every_output(tmp_path, load_recipe, summary_schema):
     }
     md = (tmp_path / "report.md").read_text()
     assert "| gpomdp |" in md and "| nac |" in md and "LQR optimum" in md
-    assert "sherman_morrison solve, KL trust region 1e-05" in md and "against w 1 transition(s) earlier" in md  # NAC as run
+    assert "sherman_morrison solve, KL trust region 1e-05" in md  # NAC as run
+    assert "against w 1 transition(s) earlier" in md
     assert "Preset: library" in md and "c ~ U(0.4, 2.0) per run" in md
     for key in ("nac_gamma = 0.995", "nac_max_kl = 1e-05", "start = scaled"):  # each change with its evidence
         assert key in md
