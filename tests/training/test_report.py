@@ -135,9 +135,10 @@ def test_write_results_prints_one_summary_line(tmp_path, capsys):
     assert line.count(" | ") == len(res) - 1
 
 
-def _full_run(tmp_path, preset, records, res=None, command="python recipes/mc.py --out X"):
+def _write(out, preset, records, record=False, res=None, command=None):
+    """A report of ``_results`` for the presets thesis and library, with the records folder ``records``."""
     return report.write_results(
-        tmp_path / preset,
+        out,
         recipe="mc",
         seed=0,
         results=res or _results(),
@@ -147,9 +148,13 @@ def _full_run(tmp_path, preset, records, res=None, command="python recipes/mc.py
         preset=preset,
         presets=("thesis", "library"),
         records=records,
-        record=True,
+        record=record,
         command=command,
     )
+
+
+def _full_run(tmp_path, preset, records, res=None, command="python recipes/mc.py --out X"):
+    return _write(tmp_path / preset, preset, records, record=True, res=res, command=command)
 
 
 def test_a_full_run_is_recorded_and_rendered_in_the_other_presets_report(tmp_path):
@@ -176,36 +181,14 @@ def test_a_full_run_is_recorded_and_rendered_in_the_other_presets_report(tmp_pat
         assert cells[3].startswith(f"{ours['final_mean']:.3f} +- {ours['final_ci95']:.3f}")  # library: this run
         assert ours["final_mean"] != t["final_mean"]
     # and the thesis report, rendered again, now finds the library's record
-    report.write_results(
-        tmp_path / "again",
-        recipe="mc",
-        seed=0,
-        results=_results(),
-        references={},
-        title="t",
-        what_was_run="r",
-        preset="thesis",
-        presets=("thesis", "library"),
-        records=records,
-    )
+    _write(tmp_path / "again", "thesis", records)
     again = (tmp_path / "again" / "report.md").read_text()
     assert "no full run recorded" not in again and "3 runs x 300 episodes" in again
 
 
 def test_without_a_record_the_column_says_so_and_nothing_is_written(tmp_path):
     records = tmp_path / "records"
-    report.write_results(
-        tmp_path / "o",
-        recipe="mc",
-        seed=0,
-        results=_results(),
-        references={},
-        title="t",
-        what_was_run="r",
-        preset="library",
-        presets=("thesis", "library"),
-        records=records,
-    )
+    _write(tmp_path / "o", "library", records)
     md = (tmp_path / "o" / "report.md").read_text()
     assert "thesis preset (the thesis's settings): no full run recorded" in md
     assert "| gpomdp | 53 (~60000) | not run |" in md
@@ -235,18 +218,7 @@ def test_a_malformed_record_or_a_bad_preset_raises(tmp_path):
     with pytest.raises(ValueError, match="mc_thesis.json: expected exactly the keys"):
         report.read_record(records / "mc_thesis.json")
     with pytest.raises(ValueError, match="preset: with records"):
-        report.write_results(
-            tmp_path / "o",
-            recipe="mc",
-            seed=0,
-            results=_results(),
-            references={},
-            title="t",
-            what_was_run="r",
-            preset="fast",
-            presets=("thesis", "library"),
-            records=records,
-        )
+        _write(tmp_path / "o", "fast", records)
     with pytest.raises(ValueError, match="record: needs records"):
         report.write_results(
             tmp_path / "o",
