@@ -8,9 +8,16 @@ is computed from the state and never read back, so an observation transform (``O
 ``transition(td) -> td``, which ``_step`` calls after validating its input and which a fast
 training loop (the batched runner, ``torch.compile``) calls directly; ``start_states(u)`` maps
 uniforms to start states, and ``_reset`` feeds it from per-element ``BatchedStreams``.
+
+``compile_step=True`` runs TorchRL's step path (``step``, ``step_and_maybe_reset``, ``rollout``) through one
+``torch.compile`` graph per step: the dynamics, the done flags, the finiteness check of the input, and the
+restart every element would make if it were done (from ``StartPool``, its next start uniforms prefetched from
+its own stream), so that the auto-reset after the step is a choice between two computed values.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -22,10 +29,19 @@ from auv_torchrl.random import BatchedStreams
 
 from ._checks import check_shape
 
-# Starts take a few uniforms per episode; a small block keeps the per-element buffers light at N = 4096.
+# Starts take a few uniforms per episode; a small block keeps the per-element buffers light at N = 4096. A
+# compiled step's env draws in bursts (StartPool refills), where the streams' per-element refill loop is most of
+# the cost: a larger block makes it rarer (the numbers do not depend on the block).
 _STREAM_BLOCK = 128
+_STREAM_BLOCK_COMPILED = 512
 # what start_states writes and a restart replaces
 _RESTART_KEYS = ("state", "step_count", "observation")
+_FLAG_KEYS = ("done", "terminated", "truncated")
+# the entries of transition's output, in the order of the compiled step's outputs
+_STEP_KEYS = ("state", "step_count", "observation", "reward", *_FLAG_KEYS)
+# start draws each element holds ahead in its StartPool (compile_step): a refill (a few ms at N = 4096) comes
+# when the quickest element has used them all; a small pool keeps the compiled step's gather in cache
+_POOL_DEPTH = 8
 
 
 def done_specs(batch_size, device) -> Composite:
@@ -72,6 +88,61 @@ def auto_reset(env: EnvBase, tensordict: TensorDictBase, with_state: bool = Fals
     return tensordict
 
 
+class StartPool:
+    """The next ``depth`` start draws (``k`` uniforms each) of every element, prefetched from its own stream.
+
+    Row ``i`` holds the uniforms ``streams`` would give element ``i``'s next ``depth`` starts, in stream
+    order (in the env's dtype, the first thing ``start_state`` does to them), and ``ptr[i]`` is the first
+    unused one: taking a start (``take``, or a compiled step's ``u.gather`` at ``ptr`` then ``commit``) reads the same numbers as drawing it from the stream would,
+    while the draw itself is a gather with a static shape (a ``torch.compile`` graph needs that; the
+    streams' draws are index lists of the data-dependent size). ``refill`` moves each row's unused draws
+    to its front and tops it up from the streams (``uniform_at``); it runs when an element has used them
+    all. Reseeding the streams needs ``clear``.
+    """
+
+    def __init__(self, streams: BatchedStreams, k: int, depth: int, device, dtype: torch.dtype = torch.float64):
+        self.streams, self.k, self.depth, self.device = streams, int(k), int(depth), torch.device(device)
+        self.u = torch.zeros(streams.n, self.depth, self.k, dtype=dtype, device=self.device)
+        self.ptr = torch.full((streams.n,), self.depth, dtype=torch.int64, device=self.device)
+
+    def clear(self) -> None:
+        """Forget the prefetched draws (after the streams are reseeded): every row refills on next use."""
+        self.ptr.fill_(self.depth)
+
+    def refill(self) -> None:
+        used = self.ptr.cpu()
+        slots = torch.arange(self.depth)
+        # row i's unused draws (slots ptr_i..) move to the front, its ptr_i fresh ones fill the back in order
+        keep = (slots + used[:, None]).clamp_(max=self.depth - 1).to(self.device)
+        u = self.u.gather(1, keep[..., None].expand(-1, -1, self.k))
+        for s in range(int(used.max()) if used.numel() else 0):
+            rows = (used > s).nonzero().squeeze(-1)
+            u[rows.to(self.device), (self.depth - used[rows] + s).to(self.device)] = self.streams.uniform_at(
+                rows, self.k
+            ).to(self.device, u.dtype)
+        self.u.copy_(u)
+        self.ptr.zero_()
+
+    def take(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``[n, k]`` uniforms: the next start draw of every element (``mask``: of the masked elements, zeros
+        for the others), advancing their pointers; what ``streams.uniform(k, mask=mask)`` gives."""
+        n = self.streams.n
+        rows = torch.arange(n, device=self.device) if mask is None else mask.reshape(-1).nonzero().squeeze(-1)
+        if rows.numel() and int(self.ptr[rows].max()) >= self.depth:
+            self.refill()
+        out = torch.zeros(n, self.k, dtype=self.u.dtype, device=self.device)
+        out[rows] = self.u[rows, self.ptr[rows]]
+        self.ptr[rows] += 1
+        return out
+
+    def commit(self, ptr: torch.Tensor, exhausted: bool) -> None:
+        """Adopt the pointers ``ptr`` a compiled step advanced (by one on the restarted elements); refill
+        when an element has ``exhausted`` its draws, so that every row keeps one for the next step."""
+        self.ptr.copy_(ptr)
+        if exhausted:
+            self.refill()
+
+
 class EpisodicEnv(EnvBase):
     """Base of ``MountainCarEnv`` and ``CartPoleEnv``: uniform box starts, step counter, done flags.
 
@@ -87,6 +158,12 @@ class EpisodicEnv(EnvBase):
         max_steps: truncation after this many steps (``None``: never truncate).
         seed: seed of the per-element start streams (``None``: drawn from torch's global RNG).
         batch_size, device, dtype: the batch (any shape), device and float dtype of the env.
+        compile_step: run ``step`` / ``step_and_maybe_reset`` (hence ``rollout``) through one
+            ``torch.compile(dynamic=False, fullgraph=True)`` graph per step (see the module docstring):
+            the same trajectories as eager within rounding (compiled kernels may fuse multiply-adds),
+            the same errors for bad input. The first step compiles (seconds). ``transition`` and
+            ``start_states`` stay eager either way. Not TorchRL's ``compile=`` (``EnvBase.compile``,
+            which compiles TorchRL's whole ``step_and_maybe_reset`` through TensorDicts).
     """
 
     state_keys = ("state", "step_count")
@@ -101,7 +178,10 @@ class EpisodicEnv(EnvBase):
         batch_size,
         device,
         dtype: torch.dtype,
+        compile_step: bool = False,
     ):
+        if not isinstance(compile_step, bool):
+            raise TypeError(f"compile_step: expected a bool, got {compile_step!r}")
         if max_steps is not None and (int(max_steps) != max_steps or max_steps < 1):
             raise ValueError(f"max_steps: expected a positive integer or None, got {max_steps}")
         if dtype not in (torch.float32, torch.float64):
@@ -115,7 +195,13 @@ class EpisodicEnv(EnvBase):
         self.state_dim = self.start_low.numel()
         self.start_uniforms = self.state_dim  # one uniform per state component
         # the streams' CPU generators are the same on every device; start_states moves their draws
-        self._streams = BatchedStreams(self.batch_size, 0, block=_STREAM_BLOCK, dtype=torch.float64)
+        block = _STREAM_BLOCK_COMPILED if compile_step else _STREAM_BLOCK
+        self._streams = BatchedStreams(self.batch_size, 0, block=block, dtype=torch.float64)
+        self.compile_step = compile_step
+        self._pool = None
+        if compile_step:
+            self._pool = StartPool(self._streams, self.start_uniforms, _POOL_DEPTH, self.device, dtype)
+        self._compiled = {}  # (dtypes, device) -> the compiled step, built on first use
         self._set_seed(seed)
 
     def _make_common_specs(self, state_spec, observation_spec) -> None:
@@ -152,12 +238,16 @@ class EpisodicEnv(EnvBase):
         (``finite``: a continuous action's finiteness too)."""
         raise NotImplementedError
 
+    def start_state(self, u: torch.Tensor) -> torch.Tensor:
+        """The start ``"state"`` of uniforms ``u`` ``[..., start_uniforms]``: a point of the start box."""
+        return self.start_low + (self.start_high - self.start_low) * u.to(self.start_low)
+
     def start_states(self, u: torch.Tensor, previous: TensorDictBase | None = None) -> TensorDict:
         """Start states from uniforms ``u`` in (0, 1) of shape ``[*S, start_uniforms]`` (the start law):
         ``"state"``, ``"step_count"`` (0) and ``"observation"``, batch ``*S``. ``previous`` (the state an
         episode ended in) is ignored: these starts do not depend on it (the signature is
         ``CableTrackingEnv``'s, whose long runs continue from it)."""
-        state = self.start_low + (self.start_high - self.start_low) * u.to(self.start_low)
+        state = self.start_state(u)
         lead = state.shape[:-1]
         count = torch.zeros((*lead, 1), dtype=torch.int64, device=state.device)
         return unchecked_tensordict(
@@ -194,6 +284,8 @@ class EpisodicEnv(EnvBase):
         if seed is None:
             seed = int(torch.randint(0, 2**62, ()))
         self._streams.seed(int(seed))
+        if self._pool is not None:
+            self._pool.clear()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None
@@ -201,7 +293,11 @@ class EpisodicEnv(EnvBase):
             # only the masked elements draw (and advance their own streams); torchrl keeps the
             # others from the input tensordict
             mask = tensordict.get("_reset").reshape(self.batch_size)
-        out = self.start_states(self._streams.uniform(self.start_uniforms, mask=mask).to(self.device))
+        if self._pool is not None:  # the prefetched draws come first (the same numbers as the streams')
+            u = self._pool.take(mask).reshape(*self.batch_size, self.start_uniforms)
+        else:
+            u = self._streams.uniform(self.start_uniforms, mask=mask).to(self.device)
+        out = self.start_states(u)
         return out.update(not_done(self.batch_size, self.device))
 
     def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -210,6 +306,8 @@ class EpisodicEnv(EnvBase):
         (the draws ``_reset`` would make for them), written by index, with their done flags cleared; the
         other elements and the entries that are not the env's keep theirs. Without the state entries
         (a hand-made TensorDict) ``auto_reset``'s generic path runs."""
+        if self._pool is not None:
+            return auto_reset(self, tensordict)  # _reset takes the pool's draws
         done = tensordict.get("done", None)
         olds = [tensordict.get(key, None) for key in _RESTART_KEYS]
         if done is None or any(old is None for old in olds):
@@ -239,12 +337,112 @@ class EpisodicEnv(EnvBase):
             return super()._step_proc_data(next_tensordict_out)
         return next_tensordict_out
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _checked_inputs(self, tensordict: TensorDictBase):
+        """``state``, ``step_count``, ``action`` of ``tensordict`` after the checks that need no values."""
         action = tensordict.get("action")
         self.check_action(action, finite=False)
-        state = tensordict.get("state")
+        state, count = tensordict.get("state"), tensordict.get("step_count")
         check_shape("state", state, (*self.batch_size, self.state_dim))
-        check_shape("step_count", tensordict.get("step_count"), (*self.batch_size, 1))
+        check_shape("step_count", count, (*self.batch_size, 1))
+        return state, count, action
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state, count, action = self._checked_inputs(tensordict)
+        if self.compile_step:
+            return self._compiled_step(state, count, action)[0]
         # one finiteness check (one host sync) for the state and, if continuous, the action
         check_finite(state=state, **({"action": action} if action.dtype.is_floating_point else {}))
         return self.transition(tensordict)
+
+    # ---------------------------------------------------------------- compile_step
+    def _fused_step(self, state, count, action, u, ptr):
+        """The compiled graph of a step on plain tensors, as a flat tuple: ``transition``'s seven outputs
+        (``_STEP_KEYS``), the root entries after the restart every element would make from its next start
+        (``u`` at ``ptr``; ``_RESTART_KEYS`` then the cleared flags), the advanced pointers, and the flags
+        [the input holds a NaN/inf, some element is done, some element has used its last prefetched draw].
+        The restart works on the state's columns with the start box's corners as scalars (the numbers of
+        ``start_state``: ``low + (high - low) * u`` in the env's dtype), as the dynamics do."""
+        next_state, reward, terminated = self.dynamics(state, action)
+        count = count + 1
+        truncated = truncation(count, self.max_steps)
+        done = terminated | truncated
+        n, k = u.shape[0], u.shape[2]
+        mask = done.reshape(n)
+        draws = u.gather(1, ptr.view(n, 1, 1).expand(n, 1, k)).view(*state.shape[:-1], k).unbind(-1)
+        low, width = self._start_box
+        columns = next_state.unbind(-1)
+        start = torch.stack(
+            [torch.where(done[..., 0], low[j] + width[j] * draws[j], columns[j]) for j in range(k)], -1
+        )
+        observation = self.observe(next_state)
+        ptr = ptr + mask
+        finite = torch.isfinite(state).all()
+        if action.dtype.is_floating_point:
+            finite = finite & torch.isfinite(action).all()
+        flags = torch.stack([~finite, mask.any(), (ptr >= u.shape[1]).any()])
+        cleared = [flag & ~done for flag in (done, terminated, truncated)]
+        return (
+            (next_state, count, observation, reward, done, terminated, truncated)
+            + (start, torch.where(done, 0, count), torch.where(done, self.observe(start), observation), *cleared)
+            + (ptr, flags)
+        )
+
+    def _build_compiled(self, args):
+        """The fused step compiled for the dtypes and shapes of ``args``: traced to one FX graph (``make_fx``)
+        and compiled by inductor with its C++ wrapper, called without dynamo's per-call frame and guard
+        machinery (what a step at N = 1024 cannot afford); shapes, dtypes and contiguity are checked before
+        every call instead (``_compiled_step``). Falls back to ``torch.compile`` (same graph, same numbers,
+        a slower call) if this torch cannot do it."""
+        # the start box's corners and widths as numbers, computed in the env's dtype (start_state's rounding)
+        self._start_box = (self.start_low.tolist(), (self.start_high - self.start_low).tolist())
+        try:
+            from torch._inductor import compile as inductor_compile
+            from torch.fx.experimental.proxy_tensor import make_fx
+
+            step = lambda state, count, action, u, ptr: self._fused_step(state, count, action, u, ptr)  # noqa: E731
+            graph = make_fx(step, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
+            return inductor_compile(graph, list(args), options={"cpp_wrapper": True, "assert_indirect_indexing": False})
+        except Exception as error:  # pragma: no cover - depends on the torch version
+            warnings.warn(f"compile_step: direct inductor compile failed ({error!r}); using torch.compile")
+            compiled = torch.compile(self._fused_step, dynamic=False, fullgraph=True)
+            return lambda *a: compiled(*a)
+
+    def _compiled_step(self, state, count, action):
+        """``(next TensorDict, root entries after the restart, advanced pointers, any done, exhausted)`` of one
+        compiled step, after the finiteness check (its error names the key, as in eager mode)."""
+        state, count, action = state.contiguous(), count.contiguous(), action.contiguous()
+        key = (state.dtype, count.dtype, action.dtype, state.device)
+        fn = self._compiled.get(key)
+        if fn is None:
+            fn = self._compiled[key] = self._build_compiled((state, count, action, self._pool.u, self._pool.ptr))
+        outs = fn(state, count, action, self._pool.u, self._pool.ptr)
+        bad, any_done, exhausted = outs[-1].tolist()  # the step's one host sync
+        if bad:
+            check_finite(state=state, **({"action": action} if action.dtype.is_floating_point else {}))
+        next_td = unchecked_tensordict(dict(zip(_STEP_KEYS, outs[:7])), self.batch_size, self.device)
+        return next_td, dict(zip(_RESTART_KEYS + _FLAG_KEYS, outs[7:13])), outs[13], any_done, exhausted
+
+    def step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """TorchRL's ``step_and_maybe_reset`` (``step``, ``step_mdp``, auto-reset: ``rollout``'s inner loop);
+        with ``compile_step``, one compiled graph gives the step and the restarts (tested against TorchRL's
+        path). Inputs TorchRL handles specially (another device, a ``"next"`` or ``"_step"`` entry, a
+        TorchRL ``compile``) take TorchRL's own path."""
+        if (
+            not self.compile_step
+            or tensordict.device != self.device
+            or "next" in tensordict.keys()
+            or "_step" in tensordict.keys()
+            or self.__dict__.get("_compiled_step_and_maybe_reset") is not None
+            or self._post_step_mdp_hooks is not None
+        ):
+            return super().step_and_maybe_reset(tensordict)
+        self._assert_tensordict_shape(tensordict)
+        next_td, restart, ptr, any_done, exhausted = self._compiled_step(*self._checked_inputs(tensordict))
+        tensordict.set("next", self._step_proc_data(next_td))
+        root = self._step_mdp(tensordict)
+        if any_done:
+            for key, value in restart.items():
+                if key in root.keys():
+                    root.set(key, value)
+            self._pool.commit(ptr, exhausted)
+        return tensordict, root

@@ -48,6 +48,8 @@ class CartPoleEnv(EpisodicEnv):
         p_max, theta_max: termination bounds (1.5 m, pi/6 rad); action_max: action bound (1).
         tau_s, nu, g: eq. 6.4 constants (1/60 s, 13.2 s^-2, 9.81 m/s^2).
         max_steps: truncation length (``None``: none); seed, device, dtype: as ``MountainCarEnv``.
+        compile_step: TorchRL's step path (``step``, ``step_and_maybe_reset``, ``rollout``) as one compiled
+            graph per step (``EpisodicEnv``): what makes ``rollout`` fast at large batches.
 
     Example:
         >>> env = CartPoleEnv(batch_size=[4], seed=0)
@@ -73,6 +75,7 @@ class CartPoleEnv(EpisodicEnv):
         seed: int | None = None,
         device="cpu",
         dtype: torch.dtype = torch.float32,
+        compile_step: bool = False,
     ):
         half = as_vector("start_half_width", start_half_width, 4)
         if (half < 0).any():
@@ -88,6 +91,7 @@ class CartPoleEnv(EpisodicEnv):
             batch_size=batch_size,
             device=device,
             dtype=dtype,
+            compile_step=compile_step,
         )
         Qt = torch.as_tensor(Q, dtype=torch.float64)
         if Qt.shape == (4,):
