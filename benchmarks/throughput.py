@@ -2,10 +2,11 @@
 in the ratios).
 
 For each batch size N: our ``MountainCarEnv`` and ``CartPoleEnv`` stepped (a) through TorchRL
-(``env.step_and_maybe_reset``: ``step`` + ``step_mdp`` + partial resets) and (b) through the raw
+(``env.step_and_maybe_reset``: ``step`` + ``step_mdp`` + partial resets; for cart-pole also with
+``CartPoleEnv(compile_step=True)``, one compiled graph per TorchRL step) and (b) through the raw
 ``transition(td)`` with a ``torch.where`` restart of the finished elements (what the batched runner
-does; with ``--compile`` also both in one ``torch.compile`` graph, what a user compiling the env's step
-gets); against gymnasium's
+does; with ``--compile`` also both in one ``torch.compile`` graph with inductor's C++ wrapper, the runner's
+settings); against gymnasium's
 ``MountainCar-v0`` (one env, ``.unwrapped``, reset on termination) and gymnasium's vectorised
 ``CartPole-v1`` (``make_vec(..., vectorization_mode="vector_entry_point")``, N envs, autoreset).
 Random actions (and the raw loop's start states) are drawn before the timed loop. For cart-pole the
@@ -21,6 +22,7 @@ best rate is kept. Prints a table and writes ``throughput.json``.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from pathlib import Path
@@ -86,8 +88,8 @@ def torchrl_stepper(env, actions: torch.Tensor):
     return step
 
 
-def ours_torchrl(cls, n: int):
-    env = cls(batch_size=(n,), seed=0)
+def ours_torchrl(cls, n: int, **kwargs):
+    env = cls(batch_size=(n,), seed=0, **kwargs)
     return torchrl_stepper(env, _random_actions(env, POOL))
 
 
@@ -108,7 +110,7 @@ def ours_raw(cls, n: int, compiled: bool = False):
             nxt.set(key, torch.where(done, start.get(key), out.get(key)))
         return nxt
 
-    step_fn = torch.compile(restart_step, dynamic=False) if compiled else restart_step
+    step_fn = torch.compile(restart_step, dynamic=False, options={"cpp_wrapper": True}) if compiled else restart_step
     td, k = env.reset().select(*env.state_keys), 0
 
     def step():
@@ -210,9 +212,10 @@ def main() -> None:
                 makers["compiled"] = lambda cls=cls, n=n: ours_raw(cls, n, compiled=True)
             if cls is CartPoleEnv:
                 makers["floor"] = lambda n=n: floor_stepper(n)
+                makers["torchrl_compiled"] = lambda n=n: ours_torchrl(CartPoleEnv, n, compile_step=True)
             sizes = dict.fromkeys(makers, n) | {"baseline": n if cls is CartPoleEnv else 1}
             best = _best(makers, sizes, args.seconds, args.repeats, CLOCKS[args.clock])
-            compiled, floor = best.get("compiled"), best.get("floor")
+            compiled, floor, trc = best.get("compiled"), best.get("floor"), best.get("torchrl_compiled")
             rows.append(
                 {
                     "env": name,
@@ -223,6 +226,8 @@ def main() -> None:
                     "baseline": theirs_name,
                     "baseline_steps_per_s": best["baseline"],
                     "ratio_torchrl": best["torchrl"] / best["baseline"],
+                    "torchrl_compile_step_steps_per_s": trc,
+                    "ratio_torchrl_compile_step": None if trc is None else trc / best["baseline"],
                     "ratio_raw": best["raw"] / best["baseline"],
                     "ratio_compiled": None if compiled is None else compiled / best["baseline"],
                     "floor_steps_per_s": floor,
@@ -231,17 +236,18 @@ def main() -> None:
             )
 
     header = (
-        f"{'env':<15}{'N':>6}{'torchrl/s':>13}{'raw/s':>13}{'baseline/s':>13}{'ratio tr':>10}{'ratio raw':>11}"
-        f"{'ratio comp':>12}{'ratio floor':>13}  baseline"
+        f"{'env':<15}{'N':>6}{'torchrl/s':>13}{'raw/s':>13}{'baseline/s':>13}{'ratio tr':>10}{'ratio tr-c':>12}"
+        f"{'ratio raw':>11}{'ratio comp':>12}{'ratio floor':>13}  baseline"
     )
     print(header)
     print("-" * len(header))
     for r in rows:
         comp = "-" if r["ratio_compiled"] is None else f"{r['ratio_compiled']:.2f}"
         floor = "-" if r["ratio_floor"] is None else f"{r['ratio_floor']:.2f}"
+        trc = "-" if r["ratio_torchrl_compile_step"] is None else f"{r['ratio_torchrl_compile_step']:.2f}"
         print(
             f"{r['env']:<15}{r['N']:>6}{r['torchrl_steps_per_s']:>13.3g}{r['raw_steps_per_s']:>13.3g}"
-            f"{r['baseline_steps_per_s']:>13.3g}{r['ratio_torchrl']:>10.2f}{r['ratio_raw']:>11.2f}{comp:>12}"
+            f"{r['baseline_steps_per_s']:>13.3g}{r['ratio_torchrl']:>10.2f}{trc:>12}{r['ratio_raw']:>11.2f}{comp:>12}"
             f"{floor:>13}  {r['baseline']}"
         )
     meta = {
@@ -251,6 +257,7 @@ def main() -> None:
         "seconds_per_measurement": args.seconds,
         "repeats": args.repeats,
         "clock": args.clock,
+        "load_average": list(os.getloadavg()),
         "machine": platform.platform(),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }

@@ -93,11 +93,11 @@ class StartPool:
 
     Row ``i`` holds the uniforms ``streams`` would give element ``i``'s next ``depth`` starts, in stream
     order (in the env's dtype, the first thing ``start_state`` does to them), and ``ptr[i]`` is the first
-    unused one: taking a start (``take``, or a compiled step's ``u.gather`` at ``ptr`` then ``commit``) reads the same numbers as drawing it from the stream would,
-    while the draw itself is a gather with a static shape (a ``torch.compile`` graph needs that; the
-    streams' draws are index lists of the data-dependent size). ``refill`` moves each row's unused draws
-    to its front and tops it up from the streams (``uniform_at``); it runs when an element has used them
-    all. Reseeding the streams needs ``clear``.
+    unused one: taking a start (``take``, or a compiled step's ``u.gather`` at ``ptr`` then ``commit``) reads
+    the same numbers as drawing it from the stream would, while the draw itself is a gather with a static
+    shape (a compiled graph needs that; the streams' draws are index lists of a data-dependent size).
+    ``refill`` moves each row's unused draws to its front and tops it up from the streams (``uniform_at``);
+    it runs when an element has used them all. Reseeding the streams needs ``clear``.
     """
 
     def __init__(self, streams: BatchedStreams, k: int, depth: int, device, dtype: torch.dtype = torch.float64):
@@ -371,9 +371,7 @@ class EpisodicEnv(EnvBase):
         draws = u.gather(1, ptr.view(n, 1, 1).expand(n, 1, k)).view(*state.shape[:-1], k).unbind(-1)
         low, width = self._start_box
         columns = next_state.unbind(-1)
-        start = torch.stack(
-            [torch.where(done[..., 0], low[j] + width[j] * draws[j], columns[j]) for j in range(k)], -1
-        )
+        start = torch.stack([torch.where(done[..., 0], low[j] + width[j] * draws[j], columns[j]) for j in range(k)], -1)
         observation = self.observe(next_state)
         ptr = ptr + mask
         finite = torch.isfinite(state).all()
@@ -399,11 +397,13 @@ class EpisodicEnv(EnvBase):
             from torch._inductor import compile as inductor_compile
             from torch.fx.experimental.proxy_tensor import make_fx
 
-            step = lambda state, count, action, u, ptr: self._fused_step(state, count, action, u, ptr)  # noqa: E731
+            step = lambda state, count, action, u, ptr: self._fused_step(state, count, action, u, ptr)
             graph = make_fx(step, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
             return inductor_compile(graph, list(args), options={"cpp_wrapper": True, "assert_indirect_indexing": False})
         except Exception as error:  # pragma: no cover - depends on the torch version
-            warnings.warn(f"compile_step: direct inductor compile failed ({error!r}); using torch.compile")
+            warnings.warn(
+                f"compile_step: direct inductor compile failed ({error!r}); using torch.compile", stacklevel=3
+            )
             compiled = torch.compile(self._fused_step, dynamic=False, fullgraph=True)
             return lambda *a: compiled(*a)
 

@@ -1,0 +1,145 @@
+"""``CartPoleEnv(compile_step=True)``: TorchRL's step path through one compiled graph per step gives the eager
+env's trajectories (same seed, restarts included), the same errors for bad input, and TorchRL's semantics."""
+
+import pytest
+import torch
+from torchrl.envs import EnvBase, ObservationNorm, TransformedEnv
+from torchrl.envs.utils import check_env_specs, step_mdp
+
+from auv_torchrl.envs import CartPoleEnv
+from auv_torchrl.envs._base import _POOL_DEPTH, StartPool
+from auv_torchrl.random import BatchedStreams
+
+N = 6
+# the direct inductor compile must work here (its fallback to torch.compile warns "compile_step: ...")
+pytestmark = pytest.mark.filterwarnings("error:compile_step")
+
+
+def _actions(steps, dtype, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(steps, N, 1, generator=g, dtype=torch.float64) * 4 - 2).to(dtype)  # some clipped
+
+
+def _pair(dtype=torch.float32, **kw):
+    kw = dict(batch_size=(N,), seed=7, dtype=dtype, **kw)
+    return CartPoleEnv(**kw), CartPoleEnv(compile_step=True, **kw)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rollout_gives_the_eager_trajectories(dtype):
+    """Same seed, same actions: the compiled rollout's states, rewards and flags are the eager ones (within
+    rounding; the done flags and step counts exactly), over more restarts per element than the prefetched
+    pool holds (its refills included)."""
+    eager, compiled = _pair(dtype, max_steps=4)
+    actions = _actions(60, dtype)
+    runs = []
+    for env in (eager, compiled):
+        env.set_seed(7)
+        td, out = env.reset(), []
+        for t in range(60):
+            data, td = env.step_and_maybe_reset(td.set("action", actions[t]))
+            out.append(data.clone())
+        runs.append(torch.stack(out, 1))
+    a, b = runs
+    restarts = int(a["next", "done"].sum(1).min())
+    assert restarts > _POOL_DEPTH  # every element used its prefetched draws up and refilled
+    for key in (("next", "done"), ("next", "terminated"), ("next", "truncated"), ("next", "step_count"), "step_count"):
+        assert torch.equal(a[key], b[key]), key
+    tol = dict(rtol=1e-6, atol=1e-7) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-14)
+    for key in ("state", ("next", "state"), ("next", "observation"), ("next", "reward"), "observation"):
+        torch.testing.assert_close(a[key], b[key], **tol)
+    assert set(a.keys(True)) == set(b.keys(True))
+
+
+def test_rollout_and_step_paths_agree_with_torchrl_own_loop():
+    """``rollout`` (TorchRL's loop over this env's ``step_and_maybe_reset``) equals TorchRL's generic
+    ``step`` + ``step_mdp`` + ``EnvBase.maybe_reset`` on the compiled env, and the eager env's rollout."""
+    actions = _actions(40, torch.float32, seed=1)
+    policy_calls = iter(range(40))
+
+    def policy(td):
+        return td.set("action", actions[next(policy_calls)])
+
+    eager, compiled = _pair(max_steps=5)
+    got = compiled.rollout(40, policy, break_when_any_done=False)
+    policy_calls = iter(range(40))
+    want = eager.rollout(40, policy, break_when_any_done=False)
+    assert torch.equal(got["next", "done"], want["next", "done"])
+    torch.testing.assert_close(got["next", "state"], want["next", "state"], rtol=1e-6, atol=1e-7)
+
+    other = CartPoleEnv(batch_size=(N,), seed=7, max_steps=5, compile_step=True)
+    td, states = other.reset(), []
+    for t in range(40):
+        td = other.step(td.set("action", actions[t]))
+        states.append(td["next", "state"])
+        td = EnvBase.maybe_reset(other, step_mdp(td))  # TorchRL's reset path: _reset with the "_reset" mask
+    torch.testing.assert_close(torch.stack(states, 1), got["next", "state"], rtol=1e-6, atol=1e-7)
+
+
+def test_bad_input_raises_the_eager_errors():
+    env = CartPoleEnv(batch_size=(2,), seed=0, compile_step=True)
+    td = env.reset()
+    with pytest.raises(ValueError, match="action: contains NaN or inf"):
+        env.step_and_maybe_reset(td.clone().set("action", torch.tensor([[0.0], [float("inf")]])))
+    with pytest.raises(ValueError, match="action: contains NaN or inf"):
+        env.step(td.clone().set("action", torch.tensor([[float("nan")], [0.0]])))
+    with pytest.raises(ValueError, match=r"action: expected shape \[2, 1\], got \[2\]"):
+        env.step_and_maybe_reset(td.clone().set("action", torch.zeros(2)))
+    with pytest.raises(TypeError, match="action: expected a floating-point tensor"):
+        env.step_and_maybe_reset(td.clone().set("action", torch.zeros(2, 1, dtype=torch.int64)))
+    bad = td.clone().set("action", torch.zeros(2, 1))
+    bad["state"][1, 0] = float("nan")
+    with pytest.raises(ValueError, match="state: contains NaN or inf"):
+        env.step_and_maybe_reset(bad)
+    bad = td.clone().set("action", torch.zeros(2, 1))
+    bad["state"] = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match=r"state: expected shape \[2, 4\], got \[2, 3\]"):
+        env.step_and_maybe_reset(bad)
+    # a rejected step consumed nothing: the next valid step is the one a fresh env takes
+    fresh = CartPoleEnv(batch_size=(2,), seed=0, compile_step=True)
+    ok = torch.full((2, 1), 0.5)
+    a = env.step_and_maybe_reset(td.clone().set("action", ok))[1]
+    b = fresh.step_and_maybe_reset(fresh.reset().set("action", ok))[1]
+    assert (a == b).all()
+    with pytest.raises(TypeError, match="compile_step: expected a bool"):
+        CartPoleEnv(compile_step=1)
+
+
+def test_specs_seeding_and_observation_transforms():
+    """check_env_specs passes; set_seed restarts the prefetched draws (the same starts as a fresh env); an
+    observation transform on top changes what is seen, not the dynamics."""
+    env = CartPoleEnv(batch_size=(N,), seed=3, compile_step=True, dtype=torch.float64)
+    check_env_specs(env, seed=0)
+    env.rollout(30, break_when_any_done=False)
+    env.set_seed(3)
+    first = CartPoleEnv(batch_size=(N,), seed=3, dtype=torch.float64).reset()["state"]
+    assert torch.equal(env.reset()["state"], first)
+    plain = CartPoleEnv(batch_size=(N,), seed=3, dtype=torch.float64)
+    norm = TransformedEnv(
+        CartPoleEnv(batch_size=(N,), seed=3, compile_step=True, dtype=torch.float64),
+        ObservationNorm(loc=0.5, scale=10.0, in_keys=["observation"]),
+    )
+    td_a, td_b = plain.reset(), norm.reset()
+    for t in range(80):
+        act = torch.full((N, 1), 0.3 * (-1) ** (t // 7), dtype=torch.float64)
+        da, td_a = plain.step_and_maybe_reset(td_a.set("action", act))
+        db, td_b = norm.step_and_maybe_reset(td_b.set("action", act.clone()))
+        assert torch.equal(da["next", "done"], db["next", "done"])
+        torch.testing.assert_close(db["next", "state"], da["next", "state"], rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(db["next", "observation"], da["next", "observation"] * 10.0 + 0.5)
+
+
+def test_start_pool_reads_each_stream_in_order():
+    """StartPool.take (masked and full) gives exactly the draws of the element's own stream, in order,
+    across refills: the numbers of BatchedStreams.uniform_at on a separate copy of the streams."""
+    n, k, depth = 5, 3, 4
+    pool = StartPool(BatchedStreams((n,), 11, block=16, dtype=torch.float64), k, depth, "cpu")
+    reference = BatchedStreams((n,), 11, block=16, dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    for t in range(30):
+        mask = torch.rand(n, generator=g) < 0.6 if t % 5 else None
+        got = pool.take(mask)
+        rows = torch.arange(n) if mask is None else mask.nonzero().squeeze(-1)
+        assert torch.equal(got[rows], reference.uniform_at(rows, k)), t
+        if mask is not None:
+            assert got[~mask].eq(0).all()
