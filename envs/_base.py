@@ -37,6 +37,8 @@ _STREAM_BLOCK_COMPILED = 512
 # what start_states writes and a restart replaces
 _RESTART_KEYS = ("state", "step_count", "observation")
 _FLAG_KEYS = ("done", "terminated", "truncated")
+# root entries step_mdp does not carry over from the root (the next ones replace them, or none)
+_NOT_CARRIED = frozenset({"next", "reward", "_reset", *_FLAG_KEYS})
 # the entries of transition's output, in the order of the compiled step's outputs
 _STEP_KEYS = ("state", "step_count", "observation", "reward", *_FLAG_KEYS)
 # start draws each element holds ahead in its StartPool (compile_step): a refill (a few ms at N = 4096) comes
@@ -61,6 +63,21 @@ def unchecked_tensordict(entries: dict[str, torch.Tensor], batch_size, device=No
     the step path's own outputs, whose shapes and device hold by construction (``TensorDict._new_unsafe``,
     as TorchRL's own ``GymLikeEnv`` builds its step outputs)."""
     return TensorDict._new_unsafe(entries, batch_size=torch.Size(batch_size), device=device)
+
+
+def _step_mdp_entries(tensordict: TensorDictBase) -> dict | None:
+    """The root entries TorchRL's ``step_mdp`` keeps for these envs (all but ``"next"``, the reward, the done
+    flags and ``"_reset"``), or ``None`` unless they are all plain tensors of a ``TensorDict`` (then
+    TorchRL's own ``step_mdp`` runs). The next state, observation and flags are the caller's to add."""
+    if type(tensordict) is not TensorDict:
+        return None
+    entries = {}
+    for key, value in tensordict.items():
+        if key not in _NOT_CARRIED:
+            if type(value) is not torch.Tensor:
+                return None
+            entries[key] = value
+    return entries
 
 
 def truncation(step_count: torch.Tensor, max_steps: int | None) -> torch.Tensor:
@@ -439,10 +456,15 @@ class EpisodicEnv(EnvBase):
         self._assert_tensordict_shape(tensordict)
         next_td, restart, ptr, any_done, exhausted = self._compiled_step(*self._checked_inputs(tensordict))
         tensordict.set("next", self._step_proc_data(next_td))
-        root = self._step_mdp(tensordict)
-        if any_done:
-            for key, value in restart.items():
-                if key in root.keys():
+        root = _step_mdp_entries(tensordict)
+        if root is None:  # nested or non-tensor entries: TorchRL's step_mdp
+            root = self._step_mdp(tensordict)
+            if any_done:
+                for key, value in restart.items():
                     root.set(key, value)
+        else:  # the root TorchRL's step_mdp builds (the plain root entries, the next state and flags)
+            root.update(restart if any_done else {key: next_td.get(key) for key in restart})
+            root = unchecked_tensordict(root, tensordict.batch_size, tensordict.device)
+        if any_done:
             self._pool.commit(ptr, exhausted)
         return tensordict, root

@@ -143,3 +143,22 @@ def test_start_pool_reads_each_stream_in_order():
         assert torch.equal(got[rows], reference.uniform_at(rows, k)), t
         if mask is not None:
             assert got[~mask].eq(0).all()
+
+
+@pytest.mark.parametrize("nested", [False, True])
+def test_step_mdp_root_is_torchrl_one(nested):
+    """The root the compiled step_and_maybe_reset returns has TorchRL's step_mdp keys and values (extra root
+    entries such as a policy's outputs kept, reward and "next" dropped, nested entries too), step by step."""
+    eager, compiled = _pair(max_steps=3)
+    actions = _actions(8, torch.float32, seed=2)
+    ta, tb = eager.reset(), compiled.reset()
+    for t in range(8):
+        for td in (ta, tb):
+            td.set("action", actions[t].clone()).set("loc", torch.full((N, 2), float(t)))
+            if nested:
+                td.set(("policy", "hidden"), torch.full((N, 3), float(t)))
+        da, ta = eager.step_and_maybe_reset(ta)
+        db, tb = compiled.step_and_maybe_reset(tb)
+        assert set(ta.keys(True)) == set(tb.keys(True)) and "reward" not in tb.keys()
+        assert set(da.keys(True)) == set(db.keys(True))
+        assert (ta == tb).all() and (da == db).all(), t
