@@ -132,11 +132,11 @@ class StartPool:
         # row i's unused draws (slots ptr_i..) move to the front, its ptr_i fresh ones fill the back in order
         keep = (slots + used[:, None]).clamp_(max=self.depth - 1).to(self.device)
         u = self.u.gather(1, keep[..., None].expand(-1, -1, self.k))
-        for s in range(int(used.max()) if used.numel() else 0):
-            rows = (used > s).nonzero().squeeze(-1)
-            u[rows.to(self.device), (self.depth - used[rows] + s).to(self.device)] = self.streams.uniform_at(
-                rows, self.k
-            ).to(self.device, u.dtype)
+        for c in used.unique().tolist():  # the rows that used c draws take their next c in one call
+            if c:
+                rows = (used == c).nonzero().squeeze(-1)
+                fresh = self.streams.uniform_at(rows, c, self.k).to(self.device, u.dtype)
+                u[rows.to(self.device), self.depth - c :] = fresh
         self.u.copy_(u)
         self.ptr.zero_()
 
