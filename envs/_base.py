@@ -372,6 +372,12 @@ class EpisodicEnv(EnvBase):
         return self.transition(tensordict)
 
     # ---------------------------------------------------------------- compile_step
+    def __getstate__(self):
+        # the compiled steps are process-local callables: a pickled env (a worker's copy) compiles its own
+        state = super().__getstate__().copy()
+        state["_compiled"] = {}
+        return state
+
     def _fused_step(self, state, count, action, u, ptr):
         """The compiled graph of a step on plain tensors, as a flat tuple: ``transition``'s seven outputs
         (``_STEP_KEYS``), the root entries after the restart every element would make from its next start

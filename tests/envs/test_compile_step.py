@@ -162,3 +162,15 @@ def test_step_mdp_root_is_torchrl_one(nested):
         assert set(ta.keys(True)) == set(tb.keys(True)) and "reward" not in tb.keys()
         assert set(da.keys(True)) == set(db.keys(True))
         assert (ta == tb).all() and (da == db).all(), t
+
+
+def test_pickled_env_compiles_its_own_step():
+    """A compiled env pickles (e.g. for a worker process) and its copy steps with the same numbers."""
+    import pickle
+
+    env = CartPoleEnv(batch_size=(N,), seed=7, compile_step=True)
+    td = env.reset().set("action", torch.full((N, 1), 0.2))
+    env.step_and_maybe_reset(td.clone())
+    copy = pickle.loads(pickle.dumps(env))
+    a, b = env.step_and_maybe_reset(td.clone())[1], copy.step_and_maybe_reset(td.clone())[1]
+    assert (a == b).all()
