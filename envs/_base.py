@@ -114,17 +114,20 @@ class StartPool:
     the same numbers as drawing it from the stream would, while the draw itself is a gather with a static
     shape (a compiled graph needs that; the streams' draws are index lists of a data-dependent size).
     ``refill`` moves each row's unused draws to its front and tops it up from the streams (``uniform_at``);
-    it runs when an element has used them all. Reseeding the streams needs ``clear``.
+    it runs whenever an element has used them all, so every row always holds an unused draw (the one a
+    compiled step reads). Reseeding the streams needs ``clear``.
     """
 
     def __init__(self, streams: BatchedStreams, k: int, depth: int, device, dtype: torch.dtype = torch.float64):
         self.streams, self.k, self.depth, self.device = streams, int(k), int(depth), torch.device(device)
         self.u = torch.zeros(streams.n, self.depth, self.k, dtype=dtype, device=self.device)
         self.ptr = torch.full((streams.n,), self.depth, dtype=torch.int64, device=self.device)
+        self.refill()
 
     def clear(self) -> None:
-        """Forget the prefetched draws (after the streams are reseeded): every row refills on next use."""
+        """Drop the prefetched draws and take fresh ones (after the streams are reseeded)."""
         self.ptr.fill_(self.depth)
+        self.refill()
 
     def refill(self) -> None:
         used = self.ptr.cpu()
@@ -145,11 +148,11 @@ class StartPool:
         for the others), advancing their pointers; what ``streams.uniform(k, mask=mask)`` gives."""
         n = self.streams.n
         rows = torch.arange(n, device=self.device) if mask is None else mask.reshape(-1).nonzero().squeeze(-1)
-        if rows.numel() and int(self.ptr[rows].max()) >= self.depth:
-            self.refill()
         out = torch.zeros(n, self.k, dtype=self.u.dtype, device=self.device)
         out[rows] = self.u[rows, self.ptr[rows]]
         self.ptr[rows] += 1
+        if rows.numel() and int(self.ptr.max()) >= self.depth:
+            self.refill()  # every row keeps an unused draw (what a compiled step reads)
         return out
 
     def commit(self, ptr: torch.Tensor, exhausted: bool) -> None:
@@ -422,7 +425,7 @@ class EpisodicEnv(EnvBase):
 
             step = lambda state, count, action, u, ptr: self._fused_step(state, count, action, u, ptr)
             graph = make_fx(step, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
-            return inductor_compile(graph, list(args), options={"cpp_wrapper": True, "assert_indirect_indexing": False})
+            return inductor_compile(graph, list(args), options={"cpp_wrapper": True})
         except Exception as error:  # pragma: no cover - depends on the torch version
             warnings.warn(
                 f"compile_step: direct inductor compile failed ({error!r}); using torch.compile", stacklevel=3

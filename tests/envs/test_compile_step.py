@@ -174,3 +174,17 @@ def test_pickled_env_compiles_its_own_step():
     copy = pickle.loads(pickle.dumps(env))
     a, b = env.step_and_maybe_reset(td.clone())[1], copy.step_and_maybe_reset(td.clone())[1]
     assert (a == b).all()
+
+
+def test_reseeding_between_reset_and_step_reads_the_new_streams():
+    """set_seed after reset, then a step (no reset in between): the restarts come from the new seed's
+    streams, as in eager mode (the pool is refilled on reseeding, never read past its end)."""
+    eager, compiled = _pair(max_steps=1)  # every element restarts after every step
+    for env in (eager, compiled):
+        env.reset()
+        env.set_seed(123)
+    td = CartPoleEnv(batch_size=(N,), seed=5).reset()  # a start that consumes neither env's draws
+    act = torch.zeros(N, 1)
+    a = eager.step_and_maybe_reset(td.clone().set("action", act))[1]
+    b = compiled.step_and_maybe_reset(td.clone().set("action", act))[1]
+    assert (a == b).all()
