@@ -5,11 +5,15 @@
     python recipes/cable_tracking_sim.py --preset thesis --out results/cable_tracking_sim_thesis
     python recipes/cable_tracking_sim.py --quick --out /tmp/cts             # about a minute
 
-``--preset library`` (the default) is the thesis's GPOMDP with two changes (``LIBRARY``), both from
-issue 10's experiment (20 runs x 1000 episodes, one factor at a time, in the report's "what was run"): a
-per-run running-mean reward baseline (b0 = -1, rate 1e-3; eq. 2.24's r - b: with r = -1 on most early
-steps alpha r z is otherwise a random walk) and exploration sigma^2 0.3, for both approximators, and the
-barycentric node values starting at 0 instead of U(-1, 1) (``init_bound``; the ANN's weights are unchanged).
+``--preset library`` (the default) is the thesis's GPOMDP with the changes in ``LIBRARY``, each from issue 10's
+experiments (20 runs x 1000 episodes, one factor at a time, in the report's "what was run"): for both
+approximators a per-run running-mean reward baseline (b0 = -1, rate 1e-3; eq. 2.24's r - b: with r = -1 on most
+early steps alpha r z is otherwise a random walk) and exploration sigma^2 0.3; for the barycentric sub-policies
+node values starting at 0 instead of U(-1, 1) (``init_bound``: a random field of saturating actions leaves some
+runs stuck far from the cable) and 5 x 5 cells instead of 10 x 10 (``divisions``: the visited states crowd into
++-20% of each axis's bounds, and the transient from a start to the reward-0 zone, where the return is lost, is
+crossed once per episode, so each of the 121 nodes of a 10-cell mesh learns from few visits; a coarser mesh
+shares each visit among fewer, wider cells, 3.4.2). The ANN's settings are otherwise unchanged.
 ``--preset thesis`` is the thesis's settings; explicit flags override either preset's values.
 
 Metric: the discrete reward per episode (6.2.1: 0 in the zone, -1 elsewhere in the image, -10 when
@@ -69,7 +73,7 @@ class Args:
     hidden: int = 3
     """ANN hidden tanh units (4-3-2, 18 weights, no biases; fig. 33)"""
     divisions: int = 10
-    """barycentric cells per axis (10 x 10 cells, 121 nodes per sub-policy; 6.2.3)"""
+    """barycentric cells per axis (10 x 10 cells, 121 nodes per sub-policy; 6.2.3); the library preset: 5 (36 nodes)"""
     init_bound: float = 1.0
     """barycentric node values start U(-b, b) ("randomly initialized", 6.2.3); 0: all zero (the library preset: a
     random field of saturating actions leaves some runs stuck far from the cable)"""
@@ -84,7 +88,7 @@ class Args:
 
 
 QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
-LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3, init_bound=0.0)  # --preset library: issue 10's
+LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3, init_bound=0.0, divisions=5)  # issue 10, EVIDENCE
 PRESETS = {"thesis": {}, "library": LIBRARY}
 RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
 # the one-line evidence for the LIBRARY changes (issue 10, 20 runs x 1000 episodes, seed 0, last-50 mean)

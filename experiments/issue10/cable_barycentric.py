@@ -10,6 +10,12 @@ factor j: a per-run factor on the SGD step (``ScaledGPOMDP``: alpha x k), a per-
 initial range (scaled per block). Every block starts from the same node draws (``init_streams``), as the
 recipe. Measured per block: the mean over runs of each 100-episode block, the mean of episodes 951-1000
 and the runs at or above the goal -13.6 (15% from the proportional controller's -11.84).
+
+``--coverage DIR`` reads a full run's checkpoints (``DIR/checkpoints/gpomdp_{ann,barycentric}.pt`` of
+``recipes/cable_tracking_sim.py``) and replays both learned policies (stochastic and mean, 10 episodes per run,
+one step per observation until the cable is lost): the return, the episodes that lose the cable, where the
+visited states lie relative to ``OBS_BOUNDS`` and the share of steps per cell of a 10 x 10 mesh, and the share
+of each mesh's nodes that learning moved.
 """
 
 from __future__ import annotations
@@ -30,7 +36,8 @@ from auv_torchrl.training.cable import DOFS, SubPolicyMeans
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
 
 GOAL = -13.6
-LIB = dict(alpha=1.0, sigma2=0.3, init=1.0)  # alpha as a factor of the recipe's 0.001
+LIB = dict(alpha=1.0, sigma2=0.3, init=1.0, brate=1e-3)  # alpha as a factor of the recipe's 0.001
+Z = dict(init=0.0)  # the library preset's zero start
 FACTORS = {
     "base": {},
     "alpha_x2": dict(alpha=2.0),
@@ -40,13 +47,24 @@ FACTORS = {
     "sigma2_0.5": dict(sigma2=0.5),
     "init_0": dict(init=0.0),
     "init_0.3": dict(init=0.3),
+    # zero start combined with one other factor
+    "z_alpha_x2": dict(Z, alpha=2.0),
+    "z_alpha_x3": dict(Z, alpha=3.0),
+    "z_alpha_x5": dict(Z, alpha=5.0),
+    "z_sigma2_0.2": dict(Z, sigma2=0.2),
+    "z_sigma2_0.5": dict(Z, sigma2=0.5),
+    "z_brate_1e-2": dict(Z, brate=1e-2),
+    "z_brate_1e-4": dict(Z, brate=1e-4),
 }
-# mesh structures: (approximator, cells per axis, fraction of OBS_BOUNDS the mesh spans per DoF axis)
+# mesh structures: (approximator, cells per axis, fraction of OBS_BOUNDS the mesh spans: one for both axes of a
+# sub-policy, or (position axis, rate axis))
 STRUCTURES = {
     "bary10": ("barycentric", 10, 1.0),
     "bary5": ("barycentric", 5, 1.0),
     "bary20": ("barycentric", 20, 1.0),
     "bary10_half": ("barycentric", 10, 0.5),
+    "bary10_rate_half": ("barycentric", 10, (1.0, 0.5)),
+    "bary5_half": ("barycentric", 5, 0.5),
     "ann": ("ann", 3, 1.0),
 }
 
@@ -68,7 +86,8 @@ def mean_module(kind: str, cells: int, span: float, runs: int, seed: int):
         return ANN(4, cells, 2, batch_shape=(runs,), streams=streams)
     meshes = []
     for d in DOFS:  # as training.cable.sub_policy_mesh, with the bounds scaled by span
-        b = [span * v for v in OBS_BOUNDS[DOF_OBS[d]]]
+        spans = span if isinstance(span, tuple) else (span, span)
+        b = [f * v for f, v in zip(spans, OBS_BOUNDS[DOF_OBS[d]])]
         meshes.append(
             BarycentricInterpolator(
                 uniform_mesh([-v for v in b], b, cells), 1, batch_shape=(runs,), init_bound=1.0, streams=streams
@@ -95,6 +114,7 @@ def run_structure(name: str, factors: list[str], a) -> dict:
     head.sigma2 = per_run("sigma2")[:, None]  # [N, 1]: each block's exploration variance
     actor = PolicyActor(head)
     loss = ScaledGPOMDP(actor, lmbda=0.98, baseline=-1.0, baseline_rate=1e-3, factor=per_run("alpha"))
+    loss.eligibility.baseline_rate = per_run("brate").to(loss.eligibility.b)  # [N]: each block's baseline rate
     learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=a.alpha))
     env = CableTrackingEnv(batch_size=(N,), reward="discrete")
     runner = BatchedRunner(env, learner, runs=N, episodes=a.episodes, seed=a.seed, metrics="return", compile=a.compile)
@@ -132,6 +152,59 @@ def _repeat_blocks(mean, n_blocks, kind, cells, span, N):
     return big
 
 
+@torch.no_grad()
+def coverage(ckpt: Path, episodes: int = 10, seed: int = 3) -> None:
+    """Where the learned policies go: see the module docstring (``--coverage``)."""
+    bounds = torch.tensor(OBS_BOUNDS)
+    means = {}
+    for name in ("gpomdp_ann", "gpomdp_barycentric"):
+        state = torch.load(ckpt / f"{name}.pt", weights_only=False)["learners"][0]["loss"]
+        p = {k.split("policy.mean.")[1]: v for k, v in state.items() if "policy.mean." in k}
+        R = next(iter(p.values())).shape[0]
+        if name == "gpomdp_ann":
+            mean = ANN(4, p["W1"].shape[-2], 2, batch_shape=(R,))
+        else:
+            mean = SubPolicyMeans(
+                *(BarycentricInterpolator([p[f"{d}.nodes_{i}"] for i in range(2)], 1, batch_shape=(R,)) for d in DOFS)
+            )
+            for d in DOFS:
+                v = p[f"{d}.values"]
+                print(f"{name} {d}: {float((v.abs() > 1e-3).float().mean()):.2f} of the nodes moved from 0")
+        mean.load_state_dict(p, strict=False)
+        means[name] = (mean, float(state["actor_network.policy.sigma2"]), R)
+    for name, (mean, sigma2, R) in means.items():
+        for std in (sigma2**0.5, 0.0):
+            gen = torch.Generator().manual_seed(seed)
+            rets, lost, obs = [], [], []
+            for e in range(episodes):
+                env = CableTrackingEnv(batch_size=(R,), reward="discrete", seed=seed + e)
+                td, alive, ret = env.reset(), torch.ones(R, dtype=torch.bool), torch.zeros(R)
+                for _ in range(env.max_steps):
+                    o = td["observation"]
+                    obs.append(o[alive])
+                    a = mean(o) + std * torch.randn(R, 2, generator=gen)
+                    td = env.transition(td.set("action", a))
+                    ret += td["reward"][:, 0] * alive
+                    alive &= ~td["terminated"][:, 0]
+                rets.append(ret)
+                lost.append(~alive)
+            ret, lost, o = torch.cat(rets), torch.cat(lost), torch.cat(obs) / bounds
+            q = np.quantile(o.abs().numpy(), 0.9, axis=0)
+            print(
+                f"{name}, action noise sd {std:.2f}: return {float(ret.mean()):.2f}, {float(lost.float().mean()):.3f} "
+                f"of episodes lose the cable (return {float(ret[lost].mean()) if lost.any() else 0.0:.1f}, the "
+                f"others {float(ret[~lost].mean()):.2f}); 90% of |obs|/bound (Theta, dTheta, x_g, dx_g) <= "
+                f"{[round(float(v), 2) for v in q]}"
+            )
+            if std:
+                for d in DOFS:
+                    cell = ((o[:, DOF_OBS[d]].clamp(-1, 1) + 1) * 5).clamp(0, 9.999).long()
+                    h = torch.zeros(10, 10).index_put_(tuple(cell.T), torch.ones(len(cell)), accumulate=True)
+                    h = (h / h.sum()).flatten().sort(descending=True).values
+                    busy = f"{h[:4].sum():.2f} / {h[:16].sum():.2f}"
+                    print(f"  {d}: share of steps in the 4 / 16 busiest cells of 100: {busy}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--plan", nargs="+", default=["bary10:base,alpha_x2,alpha_x3,alpha_x5,sigma2_0.5,init_0"])
@@ -140,8 +213,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--alpha", type=float, default=0.001)
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out")
+    p.add_argument("--coverage", help="a full run's output folder: replay its learned policies instead")
     a = p.parse_args()
+    if a.coverage:
+        return coverage(Path(a.coverage) / "checkpoints")
+    if not a.out:
+        p.error("--out is required")
     Path(a.out).mkdir(parents=True, exist_ok=True)
     summary = {"args": vars(a), "structures": {}}
     for item in a.plan:
