@@ -60,6 +60,7 @@ FACTORS = {
 # sub-policy, or (position axis, rate axis))
 STRUCTURES = {
     "bary10": ("barycentric", 10, 1.0),
+    "bary4": ("barycentric", 4, 1.0),
     "bary5": ("barycentric", 5, 1.0),
     "bary20": ("barycentric", 20, 1.0),
     "bary10_half": ("barycentric", 10, 0.5),
@@ -207,7 +208,11 @@ def coverage(ckpt: Path, episodes: int = 10, seed: int = 3) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--plan", nargs="+", default=["bary10:base,alpha_x2,alpha_x3,alpha_x5,sigma2_0.5,init_0"])
+    p.add_argument(
+        "--plan",
+        nargs="+",
+        default=["bary10:init_0,z_alpha_x2,z_alpha_x3,z_sigma2_0.5", "bary5:init_0,z_alpha_x2", "bary20:init_0"],
+    )
     p.add_argument("--runs", type=int, default=20)
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
