@@ -100,7 +100,7 @@ EVIDENCE = (
     "init_bound = 0) -14.2 +- 1.8 (9 of 20), alpha x2 / x3 / x5 -24.5 / -25.1 / -34.8, sigma^2 0.5 -26.8; with the "
     "zero start: alpha x2 / x3 -15.1 / -14.6, sigma^2 0.2 / 0.5 -17.3 / -16.3, baseline rate 1e-2 / 1e-4 -15.7 / "
     "-13.9 (10 cells -13.7, 11 of 20), 20 cells -18.6 (0 of 20), 10 cells over half the bounds -19.8 (0 of 20), "
-    "5 cells over half the bounds -15.3 (8 of 20), 5 cells -12.1 +- 0.9 (20 of 20) "
+    "5 cells over half the bounds -15.3 (8 of 20), 4 cells -11.8 (19 of 20), 5 cells -12.1 +- 0.9 (20 of 20) "
     "(experiments/issue10/cable_barycentric.py, README 6.2)"
 )
 THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
