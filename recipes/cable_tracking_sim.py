@@ -5,11 +5,15 @@
     python recipes/cable_tracking_sim.py --preset thesis --out results/cable_tracking_sim_thesis
     python recipes/cable_tracking_sim.py --quick --out /tmp/cts             # about a minute
 
-``--preset library`` (the default) is the thesis's GPOMDP with two changes (``LIBRARY``), both from
-issue 10's experiment (20 runs x 1000 episodes, one factor at a time, in the report's "what was run"): a
-per-run running-mean reward baseline (b0 = -1, rate 1e-3; eq. 2.24's r - b: with r = -1 on most early
-steps alpha r z is otherwise a random walk) and exploration sigma^2 0.3, for both approximators, and the
-barycentric node values starting at 0 instead of U(-1, 1) (``init_bound``; the ANN's weights are unchanged).
+``--preset library`` (the default) is the thesis's GPOMDP with the changes in ``LIBRARY``, each from issue 10's
+experiments (20 runs x 1000 episodes, one factor at a time, in the report's "what was run"): for both
+approximators a per-run running-mean reward baseline (b0 = -1, rate 1e-3; eq. 2.24's r - b: with r = -1 on most
+early steps alpha r z is otherwise a random walk) and exploration sigma^2 0.3; for the barycentric sub-policies
+node values starting at 0 instead of U(-1, 1) (``init_bound``: a random field of saturating actions leaves some
+runs stuck far from the cable) and 5 x 5 cells instead of 10 x 10 (``divisions``: the visited states crowd into
++-20% of each axis's bounds, and the transient from a start to the reward-0 zone, where the return is lost, is
+crossed once per episode, so each of the 121 nodes of a 10-cell mesh learns from few visits; a coarser mesh
+shares each visit among fewer, wider cells, 3.4.2). The ANN's settings are otherwise unchanged.
 ``--preset thesis`` is the thesis's settings; explicit flags override either preset's values.
 
 Metric: the discrete reward per episode (6.2.1: 0 in the zone, -1 elsewhere in the image, -10 when
@@ -69,7 +73,7 @@ class Args:
     hidden: int = 3
     """ANN hidden tanh units (4-3-2, 18 weights, no biases; fig. 33)"""
     divisions: int = 10
-    """barycentric cells per axis (10 x 10 cells, 121 nodes per sub-policy; 6.2.3)"""
+    """barycentric cells per axis (10 x 10 cells, 121 nodes per sub-policy; 6.2.3); the library preset: 5 (36 nodes)"""
     init_bound: float = 1.0
     """barycentric node values start U(-b, b) ("randomly initialized", 6.2.3); 0: all zero (the library preset: a
     random field of saturating actions leaves some runs stuck far from the cable)"""
@@ -84,7 +88,7 @@ class Args:
 
 
 QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
-LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3, init_bound=0.0)  # --preset library: issue 10's
+LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3, init_bound=0.0, divisions=5)  # issue 10, EVIDENCE
 PRESETS = {"thesis": {}, "library": LIBRARY}
 RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
 # the one-line evidence for the LIBRARY changes (issue 10, 20 runs x 1000 episodes, seed 0, last-50 mean)
@@ -93,8 +97,11 @@ EVIDENCE = (
     "alone -31.3, both -10.6 (all 20 runs in -8.9 .. -12.5; the proportional controller -11.84); barycentric: "
     "-61.8, -32.7, both -17.8 (still rising at 1000 episodes); barycentric with both, 20 runs x 1000 episodes, mean "
     "of episodes 951-1000: node values U(-1, 1) -22.3 +- 14.6 (3 of 20 runs >= -13.6), U(0, 0) (a zero start, "
-    "init_bound = 0) -14.2 +- 1.8 (9 of 20), alpha x2 / x3 / x5 -24.5 / -25.1 / -34.8, sigma^2 0.5 -26.8 "
-    "(experiments/issue10/cable_barycentric.py)"
+    "init_bound = 0) -14.2 +- 1.8 (9 of 20), alpha x2 / x3 / x5 -24.5 / -25.1 / -34.8, sigma^2 0.5 -26.8; with the "
+    "zero start: alpha x2 / x3 -15.1 / -14.6, sigma^2 0.2 / 0.5 -17.3 / -16.3, baseline rate 1e-2 / 1e-4 -15.7 / "
+    "-13.9 (10 cells -13.7, 11 of 20), 20 cells -18.6 (0 of 20), 10 cells over half the bounds -19.8 (0 of 20), "
+    "5 cells over half the bounds -15.3 (8 of 20), 4 cells -11.8 (19 of 20), 5 cells -12.1 +- 0.9 (20 of 20) "
+    "(experiments/issue10/cable_barycentric.py, README 6.2)"
 )
 THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
 
