@@ -81,6 +81,10 @@ class LSTDQ(nn.Module):
       ``refactorise()``) are in the state_dict; a checkpoint of another solver loads (the inverse is then
       rebuilt from A at the next solve), and this one's loads into another solver.
 
+    ``n_noise`` (0 in Algorithm 10): extra advantage features beside the score, e.g. ``NACLoss(noise_features=True)``'s
+    exploration-noise features; they enter phi_hat (next to the score) and phi_tilde (as 0), their weights are
+    solved with [v, w] but are not part of w (neither the angle test nor the actor step see them).
+
     z, A, b, w_prev are buffers (state_dict), float64 by default (``dtype``): with cond(A) ~1e8,
     float32 statistics already cost ~1e-3 of w in the LU solve (cart-pole, K = K*/2).
     """
@@ -101,8 +105,12 @@ class LSTDQ(nn.Module):
         rcond: float = 1e-12,
         sm_rtol: float = 1e-6,
         sm_drift: float = 1e-4,
+        n_noise: int = 0,
     ):
         super().__init__()
+        if int(n_noise) < 0:
+            raise ValueError(f"n_noise: must be >= 0 extra advantage features, got {n_noise}")
+        self.n_noise = int(n_noise)
         if solver not in SOLVERS:
             raise ValueError(f"solver: must be one of {SOLVERS}, got {solver!r}")
         self.solver, self.rcond = solver, float(rcond)
@@ -120,7 +128,7 @@ class LSTDQ(nn.Module):
             raise ValueError(f"ridge: must be positive, got {ridge}")
         if int(lag) < 1:
             raise ValueError(f"lag: must be >= 1 transitions, got {lag}")
-        D, B = self.n_critic + self.n_actor, self.batch_shape
+        D, B = self.n_critic + self.n_actor + self.n_noise, self.batch_shape
         self.register_buffer("z", torch.zeros(*B, D, dtype=dtype))
         self.register_buffer("A", torch.zeros(*B, D, D, dtype=dtype))
         self.register_buffer("b", torch.zeros(*B, D, dtype=dtype))
@@ -184,23 +192,27 @@ class LSTDQ(nn.Module):
         self.inv_ok.copy_(ok)
         self.since_refactorise.add_(1)
 
-    def accumulate(self, phi, phi_next, score, reward, terminal, start) -> None:
+    def accumulate(self, phi, phi_next, score, reward, terminal, start, noise=None) -> None:
         """Eqs. 2.49-2.51 for one transition per run: phi, phi_next ``[*B, n_critic]``, score ``[*B, n_actor]``,
-        reward ``[*B]``, terminal and start ``[*B]`` bool."""
+        reward ``[*B]``, terminal and start ``[*B]`` bool; noise ``[*B, n_noise]`` (only with ``n_noise``)."""
         B = self.batch_shape
+        if (noise is None) != (self.n_noise == 0):
+            raise ValueError(f"noise: needed exactly when n_noise > 0 (n_noise = {self.n_noise})")
         inputs = (
             ("phi", phi, (*B, self.n_critic)),
             ("phi_next", phi_next, (*B, self.n_critic)),
             ("score", score, (*B, self.n_actor)),
             ("reward", reward, B),
-        )
+        ) + ((("noise", noise, (*B, self.n_noise)),) if self.n_noise else ())
         for name, x, shape in inputs:
             if x.shape != shape:
                 raise ValueError(f"{name}: expected shape {list(shape)}, got {list(x.shape)}")
         check_finite(**{name: x for name, x, _ in inputs})
         dt = self.z.dtype
-        phi_hat = torch.cat([phi, score], -1).to(dt)
-        phi_tilde = torch.cat([phi_next.masked_fill(terminal.unsqueeze(-1), 0.0), torch.zeros_like(score)], -1).to(dt)
+        advantage = torch.cat([score, noise.to(score)], -1) if self.n_noise else score
+        phi_hat = torch.cat([phi.to(dt), advantage.to(dt)], -1)
+        phi_next = phi_next.masked_fill(terminal.unsqueeze(-1), 0.0).to(dt)
+        phi_tilde = torch.cat([phi_next, torch.zeros_like(advantage, dtype=dt)], -1)
         self.z.mul_(self.lmbda).masked_fill_(start.unsqueeze(-1), 0.0).add_(phi_hat)
         d = phi_hat - self.gamma * phi_tilde
         self.A.add_(self.z.unsqueeze(-1) * d.unsqueeze(-2))
@@ -212,7 +224,7 @@ class LSTDQ(nn.Module):
         """(v ``[*B, n_critic]``, w ``[*B, n_actor]``) solving A [v, w] = b (``solver``)."""
         solve = {"lu": self._solve_lu, "ridge": self._solve_ridge, SHERMAN_MORRISON: self._solve_inverse}
         tau = solve[self.solver]()
-        return tau[..., : self.n_critic], tau[..., self.n_critic :]
+        return tau[..., : self.n_critic], tau[..., self.n_critic : self.n_critic + self.n_actor]
 
     def _solve_inverse(self) -> torch.Tensor:
         """tau = A^-1 b from the kept inverse plus one step of iterative refinement against the exact A,
@@ -307,12 +319,20 @@ class LSTDQ(nn.Module):
         if self.solver == SHERMAN_MORRISON:  # (beta A)^-1 = A^-1 / beta
             self.A_inv.div_(forget[..., None, None].to(self.A_inv))
 
-    def step(self, phi, phi_next, score, reward, terminal, start) -> dict[str, torch.Tensor]:
+    def step(self, phi, phi_next, score, reward, terminal, start, noise=None) -> dict[str, torch.Tensor]:
         """Algorithm 10's critic for one transition per run: accumulate, solve, gate. Returns v, w, angle, stepped."""
-        self.accumulate(phi, phi_next, score, reward, terminal, start)
+        self.accumulate(phi, phi_next, score, reward, terminal, start, noise)
         v, w = self.solve()
         angle, stepped = self.gate(w)
         return {"v": v, "w": w, "angle": angle, "stepped": stepped}
+
+
+def _action_size(actor: nn.Module) -> int:
+    """Action dims of a Gaussian actor (``out_features`` of its policy), for ``NACLoss(noise_features=True)``."""
+    n = getattr(getattr(actor, "policy", actor), "out_features", None)
+    if not isinstance(n, int):
+        raise TypeError("noise_features: needs a Gaussian actor whose policy has an integer out_features")
+    return n
 
 
 class NACLoss(EpisodicLoss):
@@ -368,6 +388,17 @@ class NACLoss(EpisodicLoss):
         step_size: alpha, the optimizer's learning rate (``SGD(lr=alpha)``); required with ``max_kl``. The cap
             is on the KL of the step theta actually takes, which the loss cannot see in the optimizer, so it is
             given here rather than capping the unit step w (which would make max_kl mean max_kl / alpha^2).
+        noise_features: add the exploration-noise features e_i^2 / sigma_i^2 - 1 per action dim (e = a - mu(s)
+            of a Gaussian policy; the score of log sigma, whether sigma is learned or not) to the critic's
+            advantage features beside the compatible ones (not in the thesis, off by default). They have zero
+            mean under pi, so V = phi(s) v keeps its meaning, and their weights are not an actor step. Why: with
+            sigma fixed the advantage of a linear-Gaussian policy on an LQR has a part -M (e^2 - sigma^2) that
+            the compatible features (e x / sigma^2) cannot represent; it enters b as chi-square noise that is
+            correlated with A (phi(s') depends on e), and over the few transitions the forgetting by beta
+            (2.53) leaves in A and b, E[A^-1 b] is then biased (on the unclipped cart-pole at K_gamma the mean
+            step points to gains ~20% smaller: NAC's fixed point is not K_gamma). With these features Q is
+            exactly representable there, every TD error vanishes and A^-1 b is the exact natural gradient at
+            every transition.
 
     Example:
         >>> loss = NACLoss(PolicyActor(LinearGaussian(4, 1, batch_shape=(100,))), QuadraticFeatures(4))
@@ -415,6 +446,7 @@ class NACLoss(EpisodicLoss):
         max_kl: float | None = None,
         fisher_rate: float = 1e-3,
         step_size: float | None = None,
+        noise_features: bool = False,
     ):
         self._functional = False
         super().__init__()
@@ -427,6 +459,8 @@ class NACLoss(EpisodicLoss):
         params, batch_shape = actor_parameters(actor)
         self._init_episodes(batch_shape)
         self.register_buffer("actor_steps", torch.zeros(batch_shape, dtype=torch.long))  # angle tests passed, per run
+        self.noise_features = bool(noise_features)
+        n_noise = _action_size(actor) if self.noise_features else 0
         self.lstdq = LSTDQ(
             n_critic,
             n_per_run(params, batch_shape),
@@ -438,6 +472,7 @@ class NACLoss(EpisodicLoss):
             ridge,
             lag,
             solver=solver,
+            n_noise=n_noise,
         )
         if maintain_every is not None and int(maintain_every) < 1:
             raise ValueError(f"maintain_every: must be >= 1 transitions or None, got {maintain_every}")
@@ -533,12 +568,26 @@ class NACLoss(EpisodicLoss):
             if next_key(keys.terminated) in td.keys(include_nested=True)
             else done
         )
-        out = self.lstdq.step(phi, phi_next, score.detach(), read(td, next_key(keys.reward), R), terminal, start)
+        noise = self._noise(td) if self.noise_features else None
+        reward = read(td, next_key(keys.reward), R)
+        out = self.lstdq.step(phi, phi_next, score.detach(), reward, terminal, start, noise)
         self.episode_ended.copy_(done)
         self.actor_steps.add_(out["stepped"])
         if self.max_kl is not None:  # the KL cap of the step (max_kl): alpha w -> alpha w scale
             out["scale"] = self._kl_scale(score.detach(), out["w"], out["stepped"])
         return out
+
+    def _noise(self, td: TensorDictBase) -> torch.Tensor:
+        """``[*R, n_action]``: e^2 / sigma^2 - 1 per action dim, e = a - mu(s), of the actor's Gaussian
+        (``noise_features``)."""
+        dist = self.actor_network.get_dist(td)
+        base = getattr(dist, "base_dist", dist)
+        if not isinstance(base, torch.distributions.Normal):
+            raise TypeError(
+                f"noise_features: needs a Gaussian policy (a Normal distribution), got {type(base).__name__}"
+            )
+        e = read(td, self.tensor_keys.action).to(base.loc) - base.loc
+        return ((e / base.scale).square() - 1.0).reshape(*self.batch_shape, -1).detach()
 
     @staticmethod
     def _step(out: dict[str, torch.Tensor]) -> torch.Tensor:

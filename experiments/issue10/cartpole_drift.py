@@ -12,6 +12,10 @@ angle gate), and a per-run factor on the actor step (``ScaledNAC`` below: a cons
 decay alpha / (1 + n / T) in the run's actor steps n). Factors that are not per run (``max_kl``,
 ``lag``) get their own process (``--max-kl``, ``--lag``).
 
+Process-level factors: the env (``--action-max 1e30`` no clipping, ``--no-terminate`` no failure bounds,
+``--max-steps``: the same LQR without clipping / termination, where NAC's fixed point should be K_gamma) and the
+critic (``--noise-features``: ``NACLoss(noise_features=True)``).
+
 Measured per block: the mean return of every 100-episode block (mean over runs), the final level (last
 10% of episodes), where each run's K ends relative to K_gamma (``references.cartpole_lqr(env, gamma)``)
 every 200 episodes, and the score J(K) of each run's start and end gain under the same start law and
@@ -57,6 +61,12 @@ CONFIGS = {
     "x4_lmbda_0.95": dict(alpha=4.0, lmbda=0.95),
     "x4_lmbda_1": dict(alpha=4.0, lmbda=1.0),
     "x4_eps_10deg": dict(alpha=4.0, epsilon=math.pi / 18),
+    "x4_beta_0.99": dict(alpha=4.0, beta=0.99),
+    "x4_beta_0.999": dict(alpha=4.0, beta=0.999),
+    "x4_beta_1": dict(alpha=4.0, beta=1.0),
+    "x4_eps_5deg": dict(alpha=4.0, epsilon=math.pi / 36),
+    "x4_gamma_0.999": dict(alpha=4.0, gamma=0.999),
+    "lmbda_0.95_gamma_0.999": dict(lmbda=0.95, gamma=0.999),
 }
 
 
@@ -108,6 +118,10 @@ def main() -> None:
     p.add_argument("--sigma2", type=float, default=0.1)
     p.add_argument("--snapshot", type=int, default=200, help="episodes between K snapshots")
     p.add_argument("--eval-episodes", type=int, default=2000)
+    p.add_argument("--action-max", type=float, default=1.0, help="the env's action clip (1e30: no clipping)")
+    p.add_argument("--terminate", action=argparse.BooleanOptionalAction, default=True, help="env's failure bounds")
+    p.add_argument("--max-steps", type=int, default=200, help="episode length (truncation, bootstrapped)")
+    p.add_argument("--noise-features", action="store_true", help="NACLoss(noise_features=True): e^2/sigma^2 - 1")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--out", required=True)
     a = p.parse_args()
@@ -120,7 +134,8 @@ def main() -> None:
     def per_run(key):  # [N] float64: config j's value on block j
         return torch.tensor([c[key] for c in cfgs], dtype=torch.float64).repeat_interleave(R)
 
-    env = CartPoleEnv(max_steps=200)
+    bounds = {} if a.terminate else dict(p_max=1e30, theta_max=1e30)
+    env = CartPoleEnv(max_steps=a.max_steps, action_max=a.action_max, **bounds)
     k_star = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
     c = 0.4 + 1.6 * init_streams(R, a.seed).uniform(1, 1)  # the recipe's "scaled" law, [R, 1, 1]
     K0 = (k_star * c).repeat(n_cfg, 1, 1)  # [N, 1, 4], the same starts in every block
@@ -130,7 +145,14 @@ def main() -> None:
     actor = PolicyActor(policy)
     kl = dict(max_kl=a.max_kl, fisher_rate=1e-3, step_size=a.alpha) if a.max_kl > 0 else {}
     loss = ScaledNAC(
-        actor, QuadraticFeatures(4), lag=a.lag, factor=per_run("alpha"), decay=per_run("decay"), **BASE_SCALARS, **kl
+        actor,
+        QuadraticFeatures(4),
+        lag=a.lag,
+        factor=per_run("alpha"),
+        decay=per_run("decay"),
+        noise_features=a.noise_features,
+        **BASE_SCALARS,
+        **kl,
     )
     lq = loss.lstdq  # the per-run factors of the critic and the angle gate
     lq.lmbda, lq.gamma = per_run("lmbda")[:, None], per_run("gamma")[:, None]
@@ -139,8 +161,8 @@ def main() -> None:
     runner = BatchedRunner(env, learner, runs=N, episodes=a.episodes, seed=a.seed, metrics="return", compile=a.compile)
     snaps, t0 = {0: K0[:, 0].clone()}, time.perf_counter()
     for e in range(a.snapshot, a.episodes + 1, a.snapshot):
-        # stabilising gains never terminate: episode e ends at batched step 200 e (a falling run ends sooner)
-        res = runner.run(until_step=200 * e)
+        # stabilising gains never terminate: episode e ends at batched step max_steps e (a falling run ends sooner)
+        res = runner.run(until_step=a.max_steps * e)
         snaps[e] = policy.K.detach()[:, 0].clone()
         J = score_gains(env, snaps[e], a.sigma2, a.eval_episodes, a.seed + 1).reshape(n_cfg, R)
         ret = res.curves.numpy()[:, e - a.snapshot : e].reshape(n_cfg, R, -1).mean((1, 2))
@@ -149,6 +171,10 @@ def main() -> None:
             "episodes: " + ", ".join(f"{c} {j:.3f} / {r:.3f}" for c, j, r in zip(a.configs, J.mean(1), ret)),
             flush=True,
         )
+        for j, name in enumerate(a.configs):  # where the gains are relative to the config's K_gamma
+            k_g = torch.as_tensor(references.cartpole_lqr(env, cfgs[j]["gamma"])[0])
+            rel = (snaps[e][j * R : (j + 1) * R].double() - k_g) / k_g.abs()
+            print(f"  {name}: K offset vs K_gamma mean {np.round(rel.mean(0).tolist(), 3).tolist()}", flush=True)
     res = runner.run()
     wall = time.perf_counter() - t0
     curves = res.curves.numpy()  # [N, episodes]
