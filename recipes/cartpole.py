@@ -4,12 +4,16 @@
     python recipes/cartpole.py --preset thesis --out results/cartpole_thesis   # the thesis's settings exactly
     python recipes/cartpole.py --quick --out /tmp/cp           # under a minute
 
-``--preset library`` (the default) is the thesis's algorithms plus three changes (``LIBRARY``), each from
+``--preset library`` (the default) is the thesis's algorithms plus five changes (``LIBRARY``), each from
 an experiment of issue 10 (summarised in the report's "what was run"): NAC discounts by gamma 0.995 (its
 fixed point K_0.995 is the best linear policy for the undiscounted return; 0.95's is 3x worse), NAC's
-actor step has a KL trust region of 1e-5 (``NACLoss(max_kl=)``: no runaway from stabilising starts), and
-both learners start from K = c K*, c ~ U(0.4, 2.0) per run (every such gain stabilises; from the thesis
-preset's law about half the runs start falling and learn to fall sooner). GPOMDP is otherwise unchanged.
+actor step has a KL trust region of 1e-5 (``NACLoss(max_kl=)``: no runaway from stabilising starts), NAC's
+critic has the exploration-noise feature e^2 / sigma^2 - 1 beside the compatible ones
+(``NACLoss(noise_features=)``: without it the forgetting by beta biases the step and NAC's fixed point is ~20%
+off K_gamma even on the unclipped LQR), NAC's lambda is 0.95 (less of the quadratic V's misfit under clipping
+leaks into w), and both learners start from K = c K*, c ~ U(0.4, 2.0) per run (every such gain stabilises;
+from the thesis preset's law about half the runs start falling and learn to fall sooner). GPOMDP is otherwise
+unchanged.
 ``--preset thesis`` is the thesis's settings; explicit flags override either preset's values.
 
 Both learn the linear Gaussian policy N(a | K x, 0.1) (6.3.2) online, one update per transition;
@@ -95,6 +99,10 @@ class Args:
     (the thesis)"""
     nac_fisher_rate: float = 1e-3
     """NAC KL trust region: rate of the running Fisher estimate F (exact mean of the first 1 / rate transitions)"""
+    nac_noise_features: bool = False
+    """NAC critic: add the exploration-noise feature e^2 / sigma^2 - 1 (e = a - Kx) beside the compatible ones
+    (NACLoss(noise_features=)): with it Q of the linear Gaussian on the unclipped LQR is exactly representable and
+    A^-1 b the exact natural gradient; without it (the thesis) the forgetting by beta biases the step"""
     nac_solver: str = "sherman_morrison"
     """NAC critic solve of [v, w] = A^-1 b (eq. 2.51): "sherman_morrison" keeps A^-1 by rank-one updates
     (O(D^2) per step), "lu" refactorises A every step (O(D^3)); "ridge" the regularised normal equations of
@@ -110,7 +118,8 @@ class Args:
 
 
 QUICK = dict(runs=4, episodes=60, reference_starts=4000, compile=False)
-LIBRARY = dict(nac_gamma=0.995, nac_max_kl=1e-5, start="scaled")  # --preset library: issue 10's changes
+# --preset library: issue 10's changes
+LIBRARY = dict(nac_gamma=0.995, nac_max_kl=1e-5, start="scaled", nac_noise_features=True, nac_lmbda=0.95)
 PRESETS = {"thesis": {}, "library": LIBRARY}
 RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
 # the one-line evidence for each LIBRARY change (issue 10's experiments, seed 0), named in the report
@@ -120,6 +129,13 @@ EVIDENCE = {
     "nac_max_kl": "100 runs x 600 episodes from stabilising starts, NAC gamma 0.995: without it 3 runs end falling "
     "(-51, -39, -8), 7 end > 5% below their start, 1 has |K| > 10 |K*|; with 1e-5 none ends > 5% below its start, "
     "final mean -2.95 -> -1.98, the cap shortening ~0.06% of the actor steps",
+    "nac_noise_features": "without it NAC's fixed point is not K_gamma even on the same LQR without clipping or "
+    "failure (20 runs, alpha x4, 600 episodes: K offset -27%, -22%, +14%, +16% from K_0.995; at K_0.995 itself the "
+    "mean step is 10-60 s.e. from 0); with it every run ends at K_0.995 (offset 0.0%, 400 episodes). On the env "
+    "(20 runs x 400 episodes, alpha x4, J of the end gains): -2.10 without, -1.967 with it",
+    "nac_lmbda": "with the noise feature, the rest of the bias on the env is V's misfit (V is not quadratic once "
+    "actions clip) leaking into w through the bootstrap: 20 runs x 400 episodes, alpha x4, J of the end gains "
+    "-1.967 at lambda 0.8, -1.937 at 0.95, -1.931 at 1 (beta 0.99 or gamma 0.999 instead: -2.05, -1.99)",
     "start": "20 runs x 600 episodes: from K*_i U(0, 1) 11 of 20 runs start falling and NAC (gamma 0.995, KL cap) "
     "ends at a mean -16.95 (median -2.12), GPOMDP -19.70; from c K*, c ~ U(0.4, 2.0), every start stabilises "
     "(100 runs: NAC -1.98, GPOMDP -4.89)",
@@ -180,6 +196,7 @@ def main(args: Args) -> dict:
                 epsilon=args.nac_epsilon,
                 lag=args.nac_lag,
                 solver=args.nac_solver,
+                noise_features=args.nac_noise_features,
                 **trust_region,
             ),
             args.nac_alpha,
@@ -255,6 +272,7 @@ def main(args: Args) -> dict:
         if args.start == "fraction"
         else f"K = c K*, c ~ U({args.c_lo}, {args.c_hi}) per run"
     )
+    noise = " + the noise feature e^2 / sigma^2 - 1" if args.nac_noise_features else ""
     kl = f", KL trust region {args.nac_max_kl:g} (Fisher rate {args.nac_fisher_rate:g})" if args.nac_max_kl > 0 else ""
     changes = [f"{k} = {v} ({EVIDENCE[k]})" for k, v in LIBRARY.items() if getattr(args, k) == v]
     preset = f"Preset: {args.preset}" + (
@@ -269,7 +287,7 @@ def main(args: Args) -> dict:
         f"alpha {args.gpomdp_alpha}) in {walls['gpomdp'][0]:.0f} s ({walls['gpomdp'][1]} batched steps); NAC with "
         f"LSTD-Q(lambda) (lambda {args.nac_lmbda}, alpha {args.nac_alpha}, gamma {args.nac_gamma}, beta "
         f"{args.nac_beta}, epsilon {args.nac_epsilon:.5f} rad against w {args.nac_lag} transition(s) earlier, "
-        f"11 quadratic critic features, {args.nac_solver} solve{kl}) in "
+        f"11 quadratic critic features{noise}, {args.nac_solver} solve{kl}) in "
         f"{walls['nac'][0]:.0f} s ({walls['nac'][1]} batched steps). Env: eq. 6.4, Q = diag(1.25, 1, 12, 0.25), "
         f"R = 0.01, actions clipped to [-1, 1], starts U(-0.05, 0.05)^4, 200-step cap (SPEC 2.2)."
     )

@@ -66,7 +66,7 @@ CONFIGS = {
     "x4_beta_1": dict(alpha=4.0, beta=1.0),
     "x4_eps_5deg": dict(alpha=4.0, epsilon=math.pi / 36),
     "x4_gamma_0.999": dict(alpha=4.0, gamma=0.999),
-    "lmbda_0.95_gamma_0.999": dict(lmbda=0.95, gamma=0.999),
+    "x4_lmbda_0.95_beta_0.99": dict(alpha=4.0, lmbda=0.95, beta=0.99),
 }
 
 

@@ -58,10 +58,19 @@ def test_tiny_run_writes_every_output(tmp_path, load_recipe, summary_schema):
     }
     md = (tmp_path / "report.md").read_text()
     assert "| gpomdp |" in md and "| nac |" in md and "LQR optimum" in md
-    assert "sherman_morrison solve, KL trust region 1e-05" in md  # NAC as run
+    assert (
+        "11 quadratic critic features + the noise feature e^2 / sigma^2 - 1, sherman_morrison solve, KL trust "
+        "region 1e-05" in md
+    )  # NAC as run
     assert "against w 1 transition(s) earlier" in md
     assert "Preset: library" in md and "c ~ U(0.4, 2.0) per run" in md
-    for key in ("nac_gamma = 0.995", "nac_max_kl = 1e-05", "start = scaled"):  # each change with its evidence
+    for key in (
+        "nac_gamma = 0.995",
+        "nac_max_kl = 1e-05",
+        "start = scaled",
+        "nac_noise_features = True",
+        "nac_lmbda = 0.95",
+    ):
         assert key in md
 
 
@@ -70,6 +79,7 @@ def test_thesis_preset_is_the_field_defaults_and_flags_override_a_preset(load_re
     thesis = select_preset(cp.parse_args(cp.Args, ["--preset", "thesis"]), cp.PRESETS)
     assert thesis == cp.Args(preset="thesis")  # today's settings, field by field
     assert (thesis.nac_gamma, thesis.nac_max_kl, thesis.start, thesis.k0) == (0.95, 0.0, "fraction", 1.0)
+    assert not thesis.nac_noise_features  # Algorithm 10's critic: compatible features only
     assert (thesis.gpomdp_lmbda, thesis.gpomdp_alpha, thesis.nac_lmbda, thesis.nac_alpha) == (0.9, 0.01, 0.8, 0.01)
     library = select_preset(cp.parse_args(cp.Args, []), cp.PRESETS)
     assert {k: getattr(library, k) for k in cp.LIBRARY} == cp.LIBRARY
