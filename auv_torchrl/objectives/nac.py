@@ -329,9 +329,12 @@ class LSTDQ(nn.Module):
 
 def _action_size(actor: nn.Module) -> int:
     """Action dims of a Gaussian actor (``out_features`` of its policy), for ``NACLoss(noise_features=True)``."""
-    n = getattr(getattr(actor, "policy", actor), "out_features", None)
+    policy = getattr(actor, "policy", actor)
+    n = getattr(policy, "out_features", None)
     if not isinstance(n, int):
         raise TypeError("noise_features: needs a Gaussian actor whose policy has an integer out_features")
+    if getattr(policy, "learn_sigma", False):
+        raise ValueError("noise_features: the policy learns sigma, whose score is already this feature (A singular)")
     return n
 
 
@@ -389,8 +392,9 @@ class NACLoss(EpisodicLoss):
             is on the KL of the step theta actually takes, which the loss cannot see in the optimizer, so it is
             given here rather than capping the unit step w (which would make max_kl mean max_kl / alpha^2).
         noise_features: add the exploration-noise features e_i^2 / sigma_i^2 - 1 per action dim (e = a - mu(s)
-            of a Gaussian policy; the score of log sigma, whether sigma is learned or not) to the critic's
-            advantage features beside the compatible ones (not in the thesis, off by default). They have zero
+            of a Gaussian policy with a fixed sigma; the score of log sigma, which a learned sigma already has
+            among the compatible features, so that raises) to the critic's advantage features beside the
+            compatible ones (not in the thesis, off by default). They have zero
             mean under pi, so V = phi(s) v keeps its meaning, and their weights are not an actor step. Why: with
             sigma fixed the advantage of a linear-Gaussian policy on an LQR has a part -M (e^2 - sigma^2) that
             the compatible features (e x / sigma^2) cannot represent; it enters b as chi-square noise that is

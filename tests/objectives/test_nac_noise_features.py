@@ -90,6 +90,10 @@ def test_noise_features_leave_the_actor_step_and_gate_on_w_and_default_is_the_th
 def test_bad_input_raises():
     with pytest.raises(TypeError, match="noise_features"):
         NACLoss(PolicyActor(SoftmaxHead(torch.nn.Linear(2, 3))), QuadraticFeatures(2), noise_features=True)
+    with pytest.raises(ValueError, match="learns sigma"):
+        NACLoss(
+            PolicyActor(LinearGaussian(2, 1, sigma2=0.25, learn_sigma=True)), QuadraticFeatures(2), noise_features=True
+        )
     with pytest.raises(ValueError, match="n_noise"):
         LSTDQ(3, 2, n_noise=-1)
     core = LSTDQ(3, 2, (2,), n_noise=1)
