@@ -26,9 +26,9 @@ def check_input(x: torch.Tensor, in_features: int, batch_shape: torch.Size, name
 def batched_linear(x: torch.Tensor, weight: torch.Tensor, batch_ndim: int) -> torch.Tensor:
     """``x [*B, *extra, in] @ weight[*B, out, in]^T -> [*B, *extra, out]``, run n's weights on run n's inputs."""
     if batch_ndim == 0:
-        return x @ weight.mT
+        return x @ weight.transpose(-2, -1)  # (not .mT: a compiled while_loop cannot lift it)
     lead, extra = x.shape[:batch_ndim], x.shape[batch_ndim:-1]
-    y = x.reshape(*lead, -1, x.shape[-1]) @ weight.mT
+    y = x.reshape(*lead, -1, x.shape[-1]) @ weight.transpose(-2, -1)
     return y.reshape(*lead, *extra, weight.shape[-2])
 
 

@@ -71,7 +71,7 @@ class ANN(nn.Module):
         local gradient delta, hidden delta_h = (1 - y^2) W2^T delta, weight gradient = delta times input);
         each entry ``[*S, *param_shape]``."""
         y = torch.tanh(self._layer(x, self.W1, self.b1))
-        delta_h = (1 - y**2) * batched_linear(delta, self.W2.mT, len(self.batch_shape))
+        delta_h = (1 - y**2) * batched_linear(delta, self.W2.transpose(-2, -1), len(self.batch_shape))
         grads = {"W2": delta.unsqueeze(-1) * y.unsqueeze(-2), "W1": delta_h.unsqueeze(-1) * x.unsqueeze(-2)}
         if self.b1 is not None:
             grads.update(b1=delta_h, b2=delta)

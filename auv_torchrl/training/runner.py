@@ -42,6 +42,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.utils import NestedKey
 from torch import nn
+from torch._higher_order_ops.while_loop import while_loop
 from tqdm.auto import tqdm
 
 from ..io import save_torch
@@ -184,6 +185,7 @@ class BatchedRunner:
         action_keys: list[NestedKey] | None = None,
         fuse: int = 1,
         threads: int = 1,
+        loop: bool = True,
     ):
         if isinstance(fuse, bool) or not isinstance(fuse, int):
             raise TypeError(f"fuse: expected an int, got {type(fuse).__name__}")
@@ -228,7 +230,7 @@ class BatchedRunner:
         shape = (runs, envs)
         start = env.start_states(self.streams.uniform(env.start_uniforms).reshape(*self.batch, -1))
         self.carry_keys = list(start.keys(include_nested=True, leaves_only=True))
-        self.state = {k: start.get(k) for k in self.carry_keys}
+        self.state = {k: start.get(k).clone() for k in self.carry_keys}  # owned: a compiled step writes them
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_sum = torch.zeros(len(self.metric_keys), *shape, dtype=torch.float64)
         self.ep_count = torch.zeros(runs, dtype=torch.long)  # recorded episodes per run
@@ -241,7 +243,7 @@ class BatchedRunner:
         self._u = None
         self._rows = torch.arange(runs)[:, None].expand(shape)
         self._metric_index = torch.arange(len(self.metric_keys))[:, None, None]
-        self.compiled = bool(compile)
+        self.compiled, self.loop = bool(compile), bool(loop)
         if compile:
             self._lrs = [
                 [_sgd_lr(L.optimizer, p) for p in L.loss.online_parameters()]
@@ -339,11 +341,22 @@ class BatchedRunner:
         self._run_steps(self._u[:, :, k : k + self.fuse])
         self.step_count += self.fuse
 
-    def _steps(self, u: torch.Tensor) -> None:
-        """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]`` (compiled: one
-        graph, the loop unrolled)."""
+    def _steps(self, u: torch.Tensor) -> torch.Tensor | None:
+        """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]``. Compiled with
+        ``loop``: one graph whose ``while_loop`` runs one step's subgraph ``steps`` times (compile time flat in
+        ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
+        otherwise the steps unrolled."""
+        if self.compiled and self.loop:
+
+            def body(j):
+                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1))
+                return (j + 1,)
+
+            with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
+                return while_loop(lambda j: j < u.shape[2], body, (torch.zeros((), dtype=torch.long),))
         for j in range(u.shape[2]):
             self._transition(u[:, :, j].reshape(*self.batch, -1))
+        return None
 
     def _update(self, learner: Learner, td: TensorDict, active: torch.Tensor, lrs) -> None:
         params = learner.loss.online_parameters()
@@ -381,27 +394,28 @@ class BatchedRunner:
                 self._update(L, td, active, next(lrs) if lrs is not None else None)
         shape = (self.runs, self.envs)
         done = nxt.get("done").reshape(shape)
-        self.ep_len += 1
-        self.ep_sum = self.ep_sum + torch.stack(
-            [
-                torch.ones(shape, dtype=torch.float64) if key == STEPS else nxt.get(key).reshape(shape)
-                for key in self.metric_keys.values()
-            ]
+        # the bookkeeping tensors are updated in place (a compiled loop's body may not rebind attributes)
+        self.ep_len.add_(1)
+        self.ep_sum.add_(
+            torch.stack(
+                [
+                    torch.ones(shape, dtype=torch.float64) if key == STEPS else nxt.get(key).reshape(shape)
+                    for key in self.metric_keys.values()
+                ]
+            )
         )
         keep = done & (self.ep_slot < self.episodes) & active[:, None]
         slot = torch.where(keep, self.ep_slot, self.episodes)
         # one scatter into the base table (a write through a view would copy the whole table when compiled)
         self._curves[self._metric_index, self._rows, slot] = self.ep_sum
-        self.ep_count += keep.sum(1)
+        self.ep_count.add_(keep.sum(1))
         # episodes starting together in one run take consecutive slots in env order
         order = done.cumsum(1) if self.envs > 1 else done.long()  # (a cumsum is an extern call in the graph)
-        self.ep_slot = torch.where(done, self.n_started[:, None] + order - 1, self.ep_slot)
-        self.n_started += done.sum(1)
+        self.ep_slot.copy_(torch.where(done, self.n_started[:, None] + order - 1, self.ep_slot))
+        self.n_started.add_(done.sum(1))
         restart = self.env.start_states(u[..., k:], nxt) if self._continues else self.env.start_states(u[..., k:])
-        if not torch.compiler.is_compiling():
-            self.last_step = td  # the step's TensorDict (with "next"), for a run's callback
         reset = done.reshape(self.batch)
-        self.state = {
+        state = {
             key: torch.where(
                 reset.reshape(*self.batch, *([1] * (restart.get(key).dim() - len(self.batch)))),
                 restart.get(key),
@@ -409,6 +423,12 @@ class BatchedRunner:
             )
             for key in self.carry_keys
         }
+        if torch.compiler.is_compiling():  # the state tensors are the graph's: written in place
+            for key in self.carry_keys:
+                self.state[key].copy_(state[key])
+        else:  # eager: new tensors, so that the step's TensorDict keeps the state it started from
+            self.last_step = td  # the step's TensorDict (with "next"), for a run's callback
+            self.state = state
         self.ep_len.masked_fill_(done, 0)
         self.ep_sum.masked_fill_(done, 0.0)
 
