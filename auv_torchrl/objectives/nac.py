@@ -176,7 +176,7 @@ class LSTDQ(nn.Module):
         and ``solve`` refactorises it from the updated A."""
         Ai = self.A_inv
         u = _matvec(Ai, z)
-        v = _matvec(Ai.mT, d)
+        v = _matvec(Ai.transpose(-2, -1), d)  # (not .mT: a compiled while_loop cannot lift it)
         s = (d * u).sum(-1)
         den = 1.0 + s
         ok = self.inv_ok & (den.abs() > self.sm_rtol * (1.0 + s.abs())) & torch.isfinite(den)

@@ -244,6 +244,7 @@ class BatchedRunner:
         self._rows = torch.arange(runs)[:, None].expand(shape)
         self._metric_index = torch.arange(len(self.metric_keys))[:, None, None]
         self.compiled, self.loop = bool(compile), bool(loop)
+        self.unroll = 1
         if compile:
             self._lrs = [
                 [_sgd_lr(L.optimizer, p) for p in L.loss.online_parameters()]
@@ -348,12 +349,17 @@ class BatchedRunner:
         otherwise the steps unrolled."""
         if self.compiled and self.loop:
 
+            n = self.unroll
+            chunks = u.reshape(*u.shape[:2], -1, n, u.shape[3])
+
             def body(j):
-                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1))
+                x = chunks.index_select(2, j.reshape(1))
+                for i in range(n):
+                    self._transition(x[:, :, 0, i].reshape(*self.batch, -1))
                 return (j + 1,)
 
             with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
-                return while_loop(lambda j: j < u.shape[2], body, (torch.zeros((), dtype=torch.long),))
+                return while_loop(lambda j: j < chunks.shape[2], body, (torch.zeros((), dtype=torch.long),))
         for j in range(u.shape[2]):
             self._transition(u[:, :, j].reshape(*self.batch, -1))
         return None
