@@ -4,6 +4,8 @@
     python benchmarks/training.py --runs 100 --cases gpomdp/cartpole nac/cartpole --fuse 1 8
                                                      # compiled, one step vs 8 fused steps per call, and the
                                                      # expected wall time of the cart-pole full preset
+    python benchmarks/training.py --runs 100 --compile --no-eager --unrolled
+                                                     # also the K steps unrolled (loop=False) beside the loop
     python benchmarks/training.py --cold ...         # compile without inductor's caches (a fresh machine)
     python benchmarks/training.py --recipes          # also time each recipe's full preset (long)
     python benchmarks/training.py --from-results     # also read the stepping times of finished full runs
@@ -14,9 +16,10 @@ path the recipes take: the learners, envs and runner settings of the recipes' de
 (``_runner``), stepped by ``BatchedRunner.run`` (without the checkpoint file the recipes write every 5e4-1e5
 steps: each timing's final save would dominate it, QL's streams and curves are ~400 MB); compiled means
 ``torch.compile`` with inductor's C++ wrapper, as ``run`` always does. ``fuse`` is the runner's steps per
-compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``). N runs step together as one
-batch, so run-steps/s = N x batched steps/s. Q-learning's table is timed at N runs of one env (N <= 100: its
-tables are 81000 cells per run) and, compiled, at its recipe's shape too (10 runs x 1000 envs feeding each
+compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``), run by the graph's while_loop (the runner's
+default) or, with ``--unrolled``, also as the K steps unrolled (``loop=False``, "unrolled K=..." rows). N runs
+step together as one batch, so run-steps/s = N x batched steps/s. Q-learning's table is timed at N runs of one
+env (N <= 100: its tables are 81000 cells per run) and, compiled, at its recipe's shape too (10 runs x 1000 envs feeding each
 run's table; env transitions per second), with the time 10 runs x 1e7 episodes (the thesis's budget) would
 take. The compile time (the first call) is measured and reported apart from the rate; the rate is the best
 of ``--repeats`` timings (wall clock; the CPU-time rate is recorded too: the machine may be shared).
@@ -52,7 +55,7 @@ CARTPOLE_EPISODES = 2000
 # (the last full runs took 400000 (GPOMDP) and 394304 (NAC): some run always balances to the cap)
 CARTPOLE_STEPS = CARTPOLE_EPISODES * 200
 # fused steps per compiled call that the recipes pass (recipes/cartpole.py, recipes/mountain_car.py)
-RECIPE_FUSE = {"gpomdp/mountain_car": 16, "gpomdp/cartpole": 8, "nac/cartpole": 1, "qlearning/mountain_car": 1}
+RECIPE_FUSE = {"gpomdp/mountain_car": 256, "gpomdp/cartpole": 256, "nac/cartpole": 8, "qlearning/mountain_car": 1}
 QL_RUNS, QL_ENVS = 10, 1000  # recipes/mountain_car.py's QL: 10 runs, each with 1000 envs feeding its table
 
 
@@ -60,7 +63,7 @@ def _learner(actor, loss, alpha: float) -> Learner:
     return Learner(actor, loss, torch.optim.SGD(loss.online_parameters(), lr=alpha))
 
 
-def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1) -> BatchedRunner:
+def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1, loop: bool = True) -> BatchedRunner:
     """The recipes' learners at their default (library) preset (recipes/mountain_car.py, recipes/cartpole.py)
     at ``n`` runs (``envs`` per run: Q-learning only)."""
     if case == "gpomdp/mountain_car":  # baseline -1, scaled inputs, alpha 0.01
@@ -73,6 +76,7 @@ def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1) -> B
             metrics="steps",
             compile=compile,
             fuse=fuse,
+            loop=loop,
         )
     if case == "qlearning/mountain_car":
         ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), 3, 0.3, 0.95, 0.5, batch_shape=(n,))
@@ -87,6 +91,7 @@ def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1) -> B
             block=128,
             compile=compile,
             fuse=fuse,
+            loop=loop,
         )
     env = CartPoleEnv(max_steps=200)
     actor = PolicyActor(LinearGaussian(4, 1, sigma2=0.1, batch_shape=(n,)))
@@ -117,14 +122,17 @@ def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1) -> B
         metrics="return",
         compile=compile,
         fuse=fuse,
+        loop=loop,
     )
 
 
-def throughput(case: str, n: int, steps: int, repeats: int, compile: bool, fuse: int = 1, envs: int = 1) -> dict:
+def throughput(
+    case: str, n: int, steps: int, repeats: int, compile: bool, fuse: int = 1, envs: int = 1, loop: bool = True
+) -> dict:
     """Time ``BatchedRunner.run``: the first call (compilation included: ``warm_up_s``), then the best of
     ``repeats`` timings of ``steps`` batched steps (``run_steps_per_s``, wall clock; ``cpu_run_steps_per_s``
     from this process's CPU time), and the graphs compiled (1 unless something recompiles)."""
-    runner = _runner(case, n, compile, fuse, envs)
+    runner = _runner(case, n, compile, fuse, envs, loop)
     per_step = runner.runs * runner.envs
     steps = max(runner.block, steps // runner.block * runner.block)
     graphs = counters["stats"]["unique_graphs"]
@@ -146,7 +154,7 @@ def throughput(case: str, n: int, steps: int, repeats: int, compile: bool, fuse:
 
 
 def _label(row: dict) -> str:
-    return row["mode"] + (f" K={row['fuse']}" if row["mode"] == "compiled" else "")
+    return row["mode"] + (f" K={row['fuse']}" if row["mode"] != "eager" else "")
 
 
 def cartpole_wall_estimate(rows: list[dict]) -> dict[str, float]:
@@ -195,7 +203,7 @@ def _cell(timed: dict, n: int, mode: str) -> str:
     t = timed[n]
     return (
         f"{t['run_steps_per_s'] / 1e6:.2f}M ({t['cpu_run_steps_per_s'] / 1e6:.2f}M)"
-        + (f" {t['warm_up_s']:.0f}s" if mode == "compiled" else "")
+        + (f" {t['warm_up_s']:.0f}s" if mode != "eager" else "")
         + (f" {t['graphs']}g" if t["graphs"] > 1 else "")
     )
 
@@ -217,6 +225,7 @@ def main() -> None:
         default=["recipe"],
         help="compiled: batched steps per call to time ('recipe': each recipe's own, RECIPE_FUSE)",
     )
+    ap.add_argument("--unrolled", action="store_true", help="compiled: also time the K steps unrolled (loop=False)")
     ap.add_argument("--cold", action="store_true", help="compile without inductor's caches (as on a fresh machine)")
     ap.add_argument("--cases", nargs="+", default=CASES, choices=CASES)
     ap.add_argument("--recipes", action="store_true", help="time each recipe's full preset (tens of minutes)")
@@ -235,11 +244,20 @@ def main() -> None:
     for case in args.cases:
         modes = [] if args.no_eager else [("eager", 1)]
         modes += [("compiled", k) for k in _fuses(args.fuse, case)] if args.compile else []
+        modes += [("unrolled", k) for k in _fuses(args.fuse, case) if k > 1] if args.compile and args.unrolled else []
         # QL tables are 81000 cells per run: N = 1000 runs would need gigabytes, so QL stops at 100
         sizes = [n for n in args.runs if not (case.startswith("qlearning") and n > 100)]
         for mode, fuse in modes:
             timed = {
-                n: throughput(case, n, max(32, args.steps // (1 + n // 100)), args.repeats, mode == "compiled", fuse)
+                n: throughput(
+                    case,
+                    n,
+                    max(32, args.steps // (1 + n // 100)),
+                    args.repeats,
+                    mode != "eager",
+                    fuse,
+                    loop=mode != "unrolled",
+                )
                 for n in sizes
             }
             row = {"case": case, "mode": mode, "fuse": fuse}

@@ -23,10 +23,12 @@ One batched step (``BatchedRunner._transition``), on TensorDicts:
 4. per-episode metrics are accumulated and recorded where ``done``; ended episodes restart from
    ``env.start_states(u)`` drawn every step (used only where ``done``), so the step has no host sync.
 
-``fuse=K`` runs K such steps per call (``BatchedRunner._steps``, one compiled graph for the K steps unrolled),
-so the per-call cost (Python, guards, the compiled wrapper) is paid once per K steps; the numbers are the
-one-step path's (eager: bit for bit). Everything the host does between calls (the run check, logging,
-checkpoints, ``loss.maintain()``) then happens at chunk boundaries.
+``fuse=K`` runs K such steps per call (``BatchedRunner._steps``): compiled, one graph whose ``while_loop`` runs
+the one step's subgraph K times (its kernels called from C++, so compile time does not grow with K; ``loop=False``
+unrolls the K steps instead), so the per-call cost (Python, guards, the compiled wrapper) is paid once per K steps;
+the numbers are the one-step path's (eager: bit for bit). The loop's body changes no Python state: the env state
+and the bookkeeping tensors are written in place, without autograd. Everything the host does between calls (the
+run check, logging, checkpoints, ``loss.maintain()``) then happens at chunk boundaries.
 """
 
 from __future__ import annotations
@@ -158,8 +160,10 @@ class BatchedRunner:
             must be a multiple). The same numbers as ``fuse=1`` (eager: bit for bit; compiled: within
             rounding); the host's periodic work of ``run`` (run check, log, checkpoint, ``maintain``) happens
             at the first chunk boundary at or past each multiple of its period, so at the same steps as
-            ``fuse=1`` when ``fuse`` divides the period. Compile time grows with ``fuse`` (the steps are
-            unrolled). A ``run(callback=...)`` needs ``fuse=1``.
+            ``fuse=1`` when ``fuse`` divides the period. A ``run(callback=...)`` needs ``fuse=1``.
+        loop: compiled, run the ``fuse`` steps as a ``while_loop`` over one step's graph (default: compile time
+            flat in ``fuse``; the step runs without autograd, so a loss must not need a backward, e.g. an actor
+            with an analytic score); ``False`` unrolls them (compile time grows with ``fuse``).
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
@@ -244,7 +248,6 @@ class BatchedRunner:
         self._rows = torch.arange(runs)[:, None].expand(shape)
         self._metric_index = torch.arange(len(self.metric_keys))[:, None, None]
         self.compiled, self.loop = bool(compile), bool(loop)
-        self.unroll = 1
         if compile:
             self._lrs = [
                 [_sgd_lr(L.optimizer, p) for p in L.loss.online_parameters()]
@@ -349,17 +352,12 @@ class BatchedRunner:
         otherwise the steps unrolled."""
         if self.compiled and self.loop:
 
-            n = self.unroll
-            chunks = u.reshape(*u.shape[:2], -1, n, u.shape[3])
-
             def body(j):
-                x = chunks.index_select(2, j.reshape(1))
-                for i in range(n):
-                    self._transition(x[:, :, 0, i].reshape(*self.batch, -1))
+                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1))
                 return (j + 1,)
 
             with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
-                return while_loop(lambda j: j < chunks.shape[2], body, (torch.zeros((), dtype=torch.long),))
+                return while_loop(lambda j: j < u.shape[2], body, (torch.zeros((), dtype=torch.long),))
         for j in range(u.shape[2]):
             self._transition(u[:, :, j].reshape(*self.batch, -1))
         return None

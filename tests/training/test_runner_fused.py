@@ -6,7 +6,8 @@ import torch
 from test_runner import Walk, gpomdp_learner, ql_learner
 from torch._dynamo.utils import counters
 
-from auv_torchrl.objectives import GPOMDPLoss
+from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
+from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.runner import BatchedRunner, Learner
 
 
@@ -178,3 +179,32 @@ def test_compiled_runners_past_dynamos_recompile_limit_still_compile(monkeypatch
         _runner(1, runs=runs, episodes=4, compile=True).run()
     assert counters["stats"]["unique_graphs"] == 2
     assert not any("recompile limit" in k for k in counters["unimplemented"])
+
+
+def _nac_learner(runs):
+    policy = LinearGaussian(1, 1, sigma2=0.5, batch_shape=(runs,), dtype=torch.float64)
+    with torch.no_grad():
+        policy.mean.K.fill_(0.3)
+    actor = PolicyActor(policy)
+    # a wide angle test and a short refactorisation period: the actor moves and maintain() runs between chunks
+    loss = NACLoss(actor, QuadraticFeatures(1), epsilon=1.5, maintain_every=8, max_kl=1e-2, step_size=0.05)
+    return Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=0.05))
+
+
+@pytest.mark.parametrize("loop", [True, False])
+def test_compiled_nac_fused_steps_give_the_eager_one_step_numbers(loop):
+    """NAC's Sherman-Morrison critic (its in-graph branch to a fresh inverse, the eager maintain() every 8 steps) in
+    the compiled K-step graph, looped or unrolled, gives the eager one-step run's actor, critic and curves."""
+    one = _runner(1, episodes=20, learner=_nac_learner(3))
+    res1 = one.run()
+    fused = BatchedRunner(
+        Walk(), _nac_learner(3), runs=3, episodes=20, seed=5, block=16, compile=True, fuse=8, loop=loop
+    )
+    counters.clear()
+    resk = fused.run()
+    assert counters["stats"]["unique_graphs"] == 1 and resk.steps == res1.steps
+    assert int(one.learners[0].loss.actor_steps.sum()) > 0  # the actor did move
+    _assert_same(one, res1, fused, resk, rtol=1e-7, atol=1e-10)
+    torch.testing.assert_close(
+        fused.learners[0].loss.lstdq.A_inv, one.learners[0].loss.lstdq.A_inv, rtol=1e-7, atol=1e-10
+    )
