@@ -19,9 +19,9 @@ steps: each timing's final save would dominate it, QL's streams and curves are ~
 compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``), run by the graph's while_loop (the runner's
 default) or, with ``--unrolled``, also as the K steps unrolled (``loop=False``, "unrolled K=..." rows). N runs
 step together as one batch, so run-steps/s = N x batched steps/s. Q-learning's table is timed at N runs of one
-env (N <= 100: its tables are 81000 cells per run) and, compiled, at its recipe's shape too (10 runs x 1000 envs feeding each
-run's table; env transitions per second), with the time 10 runs x 1e7 episodes (the thesis's budget) would
-take. The compile time (the first call) is measured and reported apart from the rate; the rate is the best
+env (N <= 100: its tables are 81000 cells per run) and, compiled, at its recipe's shape too (10 runs x 1000
+envs feeding each run's table; env transitions per second), with the time 10 runs x 1e7 episodes (the thesis's
+budget) would take. The compile time (the first call) is measured and reported apart from the rate; the rate is the best
 of ``--repeats`` timings (wall clock; the CPU-time rate is recorded too: the machine may be shared).
 Printed as a table and written to ``benchmarks/results/training.json``. One thread (``OMP_NUM_THREADS=1``).
 """
