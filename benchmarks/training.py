@@ -4,8 +4,9 @@
     python benchmarks/training.py --runs 100 --cases gpomdp/cartpole nac/cartpole --fuse 1 8
                                                      # compiled, one step vs 8 fused steps per call, and the
                                                      # expected wall time of the cart-pole full preset
-    python benchmarks/training.py --runs 100 --compile --no-eager --unrolled
-                                                     # also the K steps unrolled (loop=False) beside the loop
+    python benchmarks/training.py --runs 100 --compile --no-eager --unrolled 8 16
+                                                     # also K = 8 and 16 steps unrolled (loop=False), the
+                                                     # runner's former graph, beside the loop
     python benchmarks/training.py --cold ...         # compile without inductor's caches (a fresh machine)
     python benchmarks/training.py --recipes          # also time each recipe's full preset (long)
     python benchmarks/training.py --from-results     # also read the stepping times of finished full runs
@@ -17,7 +18,7 @@ path the recipes take: the learners, envs and runner settings of the recipes' de
 steps: each timing's final save would dominate it, QL's streams and curves are ~400 MB); compiled means
 ``torch.compile`` with inductor's C++ wrapper, as ``run`` always does. ``fuse`` is the runner's steps per
 compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``), run by the graph's while_loop (the runner's
-default) or, with ``--unrolled``, also as the K steps unrolled (``loop=False``, "unrolled K=..." rows). N runs
+default) or, with ``--unrolled K ...``, also as K steps unrolled (``loop=False``, "unrolled K=..." rows). N runs
 step together as one batch, so run-steps/s = N x batched steps/s. Q-learning's table is timed at N runs of one
 env (N <= 100: its tables are 81000 cells per run) and, compiled, at its recipe's shape too (10 runs x 1000
 envs feeding each run's table; env transitions per second), with the time 10 runs x 1e7 episodes (the thesis's
@@ -225,7 +226,9 @@ def main() -> None:
         default=["recipe"],
         help="compiled: batched steps per call to time ('recipe': each recipe's own, RECIPE_FUSE)",
     )
-    ap.add_argument("--unrolled", action="store_true", help="compiled: also time the K steps unrolled (loop=False)")
+    ap.add_argument(
+        "--unrolled", type=int, nargs="*", default=[], help="compiled: also time these K steps unrolled (loop=False)"
+    )
     ap.add_argument("--cold", action="store_true", help="compile without inductor's caches (as on a fresh machine)")
     ap.add_argument("--cases", nargs="+", default=CASES, choices=CASES)
     ap.add_argument("--recipes", action="store_true", help="time each recipe's full preset (tens of minutes)")
@@ -244,7 +247,7 @@ def main() -> None:
     for case in args.cases:
         modes = [] if args.no_eager else [("eager", 1)]
         modes += [("compiled", k) for k in _fuses(args.fuse, case)] if args.compile else []
-        modes += [("unrolled", k) for k in _fuses(args.fuse, case) if k > 1] if args.compile and args.unrolled else []
+        modes += [("unrolled", k) for k in args.unrolled] if args.compile else []
         # QL tables are 81000 cells per run: N = 1000 runs would need gigabytes, so QL stops at 100
         sizes = [n for n in args.runs if not (case.startswith("qlearning") and n > 100)]
         for mode, fuse in modes:

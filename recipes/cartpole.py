@@ -196,7 +196,7 @@ def main(args: Args) -> dict:
             seed=args.seed,
             metrics="return",
             compile=args.compile,
-            fuse=8 if name == "gpomdp" else 1,  # 8 steps per compiled call (benchmarks/training.py: compile vs K)
+            fuse=256 if name == "gpomdp" else 8,  # steps per compiled call (NAC: 8 divides maintain_every 1000)
         )
         res = runner.run(
             checkpoint=out / "checkpoints" / f"{name}.pt",

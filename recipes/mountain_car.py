@@ -163,7 +163,7 @@ def main(args: Args) -> dict:
             seed=args.seed,
             metrics="steps",
             compile=args.compile,
-            fuse=16,  # 16 steps per compiled call (benchmarks/training.py: compile time vs fuse)
+            fuse=256,  # 256 steps per compiled call, one while_loop (benchmarks/training.py)
         )
 
     # tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run; SGD(alpha) on its sparse gradient
