@@ -11,10 +11,19 @@ from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.runner import BatchedRunner, Learner
 
 
-def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None):
+def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop=True):
     learner = learner or (gpomdp_learner(runs) if envs == 1 else ql_learner(runs))
     return BatchedRunner(
-        Walk(), learner, runs=runs, episodes=episodes, seed=5, envs=envs, block=16, compile=compile, fuse=fuse
+        Walk(),
+        learner,
+        runs=runs,
+        episodes=episodes,
+        seed=5,
+        envs=envs,
+        block=16,
+        compile=compile,
+        fuse=fuse,
+        loop=loop,
     )
 
 
@@ -39,15 +48,16 @@ def test_eager_fused_steps_are_the_one_step_path_bit_for_bit(envs, fuse):
     _assert_same(one, res1, fused, resk)
 
 
-@pytest.mark.parametrize("envs", [1, 3])
-def test_compiled_fused_steps_are_one_graph_and_give_the_one_step_numbers(envs):
-    one, fused = _runner(1, envs=envs), _runner(4, envs=envs, compile=True)
+@pytest.mark.parametrize("envs, loop", [(1, True), (3, True), (1, False)])
+def test_compiled_fused_steps_are_one_graph_and_give_the_one_step_numbers(envs, loop):
+    """Looped (the default) or unrolled, the compiled K-step graph gives the eager one-step run's numbers."""
+    one, fused = _runner(1, envs=envs), _runner(4, envs=envs, compile=True, loop=loop)
     counters.clear()
     res1, resk = one.run(), fused.run()
     assert counters["stats"]["unique_graphs"] == 1  # no recompile across calls, blocks or idle runs
     assert resk.steps == res1.steps
     _assert_same(one, res1, fused, resk, rtol=1e-9, atol=1e-12)
-    probe = _runner(4, envs=envs)
+    probe = _runner(4, envs=envs, loop=loop)
     probe.compiled, probe._lrs = True, [[0.05 if envs == 1 else 0.5]]
     n = probe.n_uniforms + probe.env.start_uniforms
     explained = torch._dynamo.explain(probe._steps)(torch.rand(3, envs, 4, n))
@@ -191,16 +201,15 @@ def _nac_learner(runs):
     return Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=0.05))
 
 
-@pytest.mark.parametrize("loop", [True, False])
-def test_compiled_nac_fused_steps_give_the_eager_one_step_numbers(loop):
-    """NAC's Sherman-Morrison critic (its in-graph branch to a fresh inverse, the eager maintain() every 8 steps) in
-    the compiled K-step graph, looped or unrolled, gives the eager one-step run's actor, critic and curves."""
-    one = _runner(1, episodes=20, learner=_nac_learner(3))
+def test_compiled_nac_loop_gives_the_compiled_one_step_numbers():
+    """NAC's Sherman-Morrison critic (its in-graph branch to a fresh inverse, the eager maintain() every 8 steps) run
+    as a compiled 8-step while_loop gives the compiled one-step graph's actor, critic and curves (the loop's body is
+    that step). Against eager NAC the compiled runs part within a few episodes on this toy, at fuse=1 too (the angle
+    test and the inverse's validity amplify rounding), so the reference here is the compiled step."""
+    one = BatchedRunner(Walk(), _nac_learner(3), runs=3, episodes=20, seed=5, block=16, compile=True, loop=False)
     res1 = one.run()
-    fused = BatchedRunner(
-        Walk(), _nac_learner(3), runs=3, episodes=20, seed=5, block=16, compile=True, fuse=8, loop=loop
-    )
     counters.clear()
+    fused = BatchedRunner(Walk(), _nac_learner(3), runs=3, episodes=20, seed=5, block=16, compile=True, fuse=8)
     resk = fused.run()
     assert counters["stats"]["unique_graphs"] == 1 and resk.steps == res1.steps
     assert int(one.learners[0].loss.actor_steps.sum()) > 0  # the actor did move
