@@ -161,9 +161,10 @@ class BatchedRunner:
             rounding); the host's periodic work of ``run`` (run check, log, checkpoint, ``maintain``) happens
             at the first chunk boundary at or past each multiple of its period, so at the same steps as
             ``fuse=1`` when ``fuse`` divides the period. A ``run(callback=...)`` needs ``fuse=1``.
-        loop: compiled, run the ``fuse`` steps as a ``while_loop`` over one step's graph (default: compile time
-            flat in ``fuse``; the step runs without autograd, so a loss must not need a backward, e.g. an actor
-            with an analytic score); ``False`` unrolls them (compile time grows with ``fuse``).
+        loop: compiled with ``fuse > 1``, run the steps as a ``while_loop`` over one step's graph (default: compile
+            time flat in ``fuse``; the step runs without autograd, so a loss must not need a backward, e.g. an actor
+            with an analytic score); ``False`` unrolls them (compile time grows with ``fuse``). ``fuse=1`` compiles
+            the one step as before.
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
@@ -350,10 +351,10 @@ class BatchedRunner:
         ``loop``: one graph whose ``while_loop`` runs one step's subgraph ``steps`` times (compile time flat in
         ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
         otherwise the steps unrolled."""
-        if self.compiled and self.loop:
+        if self.compiled and self.loop and u.shape[2] > 1:
 
             def body(j):
-                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1))
+                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1), in_place=True)
                 return (j + 1,)
 
             with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
@@ -380,7 +381,8 @@ class BatchedRunner:
         learner.optimizer.step()
         learner.optimizer.zero_grad(set_to_none=True)
 
-    def _transition(self, u: torch.Tensor) -> None:
+    def _transition(self, u: torch.Tensor, in_place: bool = False) -> None:
+        """One batched step; ``in_place``: write the env state into its tensors (a loop's body rebinds nothing)."""
         td = TensorDict(dict(self.state), batch_size=self.batch)
         active = self.ep_count < self.episodes
         k = 0
@@ -427,11 +429,12 @@ class BatchedRunner:
             )
             for key in self.carry_keys
         }
-        if torch.compiler.is_compiling():  # the state tensors are the graph's: written in place
+        if in_place:
             for key in self.carry_keys:
                 self.state[key].copy_(state[key])
-        else:  # eager: new tensors, so that the step's TensorDict keeps the state it started from
-            self.last_step = td  # the step's TensorDict (with "next"), for a run's callback
+        else:  # new tensors: the step's TensorDict keeps the state it started from
+            if not torch.compiler.is_compiling():
+                self.last_step = td  # the step's TensorDict (with "next"), for a run's callback
             self.state = state
         self.ep_len.masked_fill_(done, 0)
         self.ep_sum.masked_fill_(done, 0.0)
