@@ -180,13 +180,14 @@ def test_run_steps_with_the_runners_threads_and_restores_the_callers():
         BatchedRunner(Walk(), gpomdp_learner(2), runs=2, episodes=3, threads=0)
 
 
-def test_compiled_runners_past_dynamos_recompile_limit_still_compile(monkeypatch):
+def test_compiled_runners_past_dynamos_recompile_limit_still_compile():
     """Every runner compiles the same code object with its own shapes: with dynamo's limit at 1, a second
     runner of another batch size would silently run eager; the runner lifts the limit while it runs."""
-    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
     counters.clear()
-    for runs in (2, 3):
-        _runner(1, runs=runs, episodes=4, compile=True).run()
+    # (config.patch, not monkeypatch: undoing a monkeypatch deletes the config entry, breaking later tests)
+    with torch._dynamo.config.patch(recompile_limit=1):
+        for runs in (2, 3):
+            _runner(1, runs=runs, episodes=4, compile=True).run()
     assert counters["stats"]["unique_graphs"] == 2
     assert not any("recompile limit" in k for k in counters["unimplemented"])
 
