@@ -163,8 +163,11 @@ def cartpole_wall_estimate(rows: list[dict]) -> dict[str, float]:
     compiled ``fuse``), from the N = 100 timings: first call (compile) + CARTPOLE_STEPS / batched steps per
     second, summed over the two learners."""
     out = {}
-    for label in {_label(r) for r in rows}:
-        got = {r["case"]: r for r in rows if _label(r) == label and 100 in r["run_steps_per_s"]}
+    groups = {label: [r for r in rows if _label(r) == label] for label in {_label(r) for r in rows}}
+    # the recipe's own settings: each learner at its RECIPE_FUSE, looped
+    groups["compiled, recipe K"] = [r for r in rows if r["mode"] == "compiled" and r["fuse"] == RECIPE_FUSE[r["case"]]]
+    for label, group in groups.items():
+        got = {r["case"]: r for r in group if 100 in r["run_steps_per_s"]}
         if {"gpomdp/cartpole", "nac/cartpole"} <= set(got):
             out[label] = sum(
                 CARTPOLE_STEPS * 100 / got[c]["run_steps_per_s"][100] + got[c]["warm_up_s"][100]
