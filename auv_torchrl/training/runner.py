@@ -23,10 +23,12 @@ One batched step (``BatchedRunner._transition``), on TensorDicts:
 4. per-episode metrics are accumulated and recorded where ``done``; ended episodes restart from
    ``env.start_states(u)`` drawn every step (used only where ``done``), so the step has no host sync.
 
-``fuse=K`` runs K such steps per call (``BatchedRunner._steps``, one compiled graph for the K steps unrolled),
-so the per-call cost (Python, guards, the compiled wrapper) is paid once per K steps; the numbers are the
-one-step path's (eager: bit for bit). Everything the host does between calls (the run check, logging,
-checkpoints, ``loss.maintain()``) then happens at chunk boundaries.
+``fuse=K`` runs K such steps per call (``BatchedRunner._steps``): compiled, one graph whose ``while_loop`` runs
+the one step's subgraph K times (its kernels called from C++, so compile time does not grow with K; ``loop=False``
+unrolls the K steps instead), so the per-call cost (Python, guards, the compiled wrapper) is paid once per K steps;
+the numbers are the one-step path's (eager: bit for bit). The loop's body changes no Python state: the env state
+and the bookkeeping tensors are written in place, without autograd. Everything the host does between calls (the
+run check, logging, checkpoints, ``loss.maintain()``) then happens at chunk boundaries.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.utils import NestedKey
 from torch import nn
+from torch._higher_order_ops.while_loop import while_loop
 from tqdm.auto import tqdm
 
 from ..io import save_torch
@@ -157,8 +160,11 @@ class BatchedRunner:
             must be a multiple). The same numbers as ``fuse=1`` (eager: bit for bit; compiled: within
             rounding); the host's periodic work of ``run`` (run check, log, checkpoint, ``maintain``) happens
             at the first chunk boundary at or past each multiple of its period, so at the same steps as
-            ``fuse=1`` when ``fuse`` divides the period. Compile time grows with ``fuse`` (the steps are
-            unrolled). A ``run(callback=...)`` needs ``fuse=1``.
+            ``fuse=1`` when ``fuse`` divides the period. A ``run(callback=...)`` needs ``fuse=1``.
+        loop: compiled with ``fuse > 1``, run the steps as a ``while_loop`` over one step's graph (default: compile
+            time flat in ``fuse``; the step runs without autograd, so a loss must not need a backward, e.g. an actor
+            with an analytic score); ``False`` unrolls them (compile time grows with ``fuse``). ``fuse=1`` compiles
+            the one step as before.
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
@@ -184,6 +190,7 @@ class BatchedRunner:
         action_keys: list[NestedKey] | None = None,
         fuse: int = 1,
         threads: int = 1,
+        loop: bool = True,
     ):
         if isinstance(fuse, bool) or not isinstance(fuse, int):
             raise TypeError(f"fuse: expected an int, got {type(fuse).__name__}")
@@ -228,7 +235,7 @@ class BatchedRunner:
         shape = (runs, envs)
         start = env.start_states(self.streams.uniform(env.start_uniforms).reshape(*self.batch, -1))
         self.carry_keys = list(start.keys(include_nested=True, leaves_only=True))
-        self.state = {k: start.get(k) for k in self.carry_keys}
+        self.state = {k: start.get(k).clone() for k in self.carry_keys}  # owned: a compiled step writes them
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_sum = torch.zeros(len(self.metric_keys), *shape, dtype=torch.float64)
         self.ep_count = torch.zeros(runs, dtype=torch.long)  # recorded episodes per run
@@ -241,7 +248,7 @@ class BatchedRunner:
         self._u = None
         self._rows = torch.arange(runs)[:, None].expand(shape)
         self._metric_index = torch.arange(len(self.metric_keys))[:, None, None]
-        self.compiled = bool(compile)
+        self.compiled, self.loop = bool(compile), bool(loop)
         if compile:
             self._lrs = [
                 [_sgd_lr(L.optimizer, p) for p in L.loss.online_parameters()]
@@ -339,11 +346,22 @@ class BatchedRunner:
         self._run_steps(self._u[:, :, k : k + self.fuse])
         self.step_count += self.fuse
 
-    def _steps(self, u: torch.Tensor) -> None:
-        """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]`` (compiled: one
-        graph, the loop unrolled)."""
+    def _steps(self, u: torch.Tensor) -> torch.Tensor | None:
+        """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]``. Compiled with
+        ``loop``: one graph whose ``while_loop`` runs one step's subgraph ``steps`` times (compile time flat in
+        ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
+        otherwise the steps unrolled."""
+        if self.compiled and self.loop and u.shape[2] > 1:
+
+            def body(j):
+                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1), in_place=True)
+                return (j + 1,)
+
+            with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
+                return while_loop(lambda j: j < u.shape[2], body, (torch.zeros((), dtype=torch.long),))
         for j in range(u.shape[2]):
             self._transition(u[:, :, j].reshape(*self.batch, -1))
+        return None
 
     def _update(self, learner: Learner, td: TensorDict, active: torch.Tensor, lrs) -> None:
         params = learner.loss.online_parameters()
@@ -363,7 +381,8 @@ class BatchedRunner:
         learner.optimizer.step()
         learner.optimizer.zero_grad(set_to_none=True)
 
-    def _transition(self, u: torch.Tensor) -> None:
+    def _transition(self, u: torch.Tensor, in_place: bool = False) -> None:
+        """One batched step; ``in_place``: write the env state into its tensors (a loop's body rebinds nothing)."""
         td = TensorDict(dict(self.state), batch_size=self.batch)
         active = self.ep_count < self.episodes
         k = 0
@@ -381,27 +400,28 @@ class BatchedRunner:
                 self._update(L, td, active, next(lrs) if lrs is not None else None)
         shape = (self.runs, self.envs)
         done = nxt.get("done").reshape(shape)
-        self.ep_len += 1
-        self.ep_sum = self.ep_sum + torch.stack(
-            [
-                torch.ones(shape, dtype=torch.float64) if key == STEPS else nxt.get(key).reshape(shape)
-                for key in self.metric_keys.values()
-            ]
+        # the bookkeeping tensors are updated in place (a compiled loop's body may not rebind attributes)
+        self.ep_len.add_(1)
+        self.ep_sum.add_(
+            torch.stack(
+                [
+                    torch.ones(shape, dtype=torch.float64) if key == STEPS else nxt.get(key).reshape(shape)
+                    for key in self.metric_keys.values()
+                ]
+            )
         )
         keep = done & (self.ep_slot < self.episodes) & active[:, None]
         slot = torch.where(keep, self.ep_slot, self.episodes)
         # one scatter into the base table (a write through a view would copy the whole table when compiled)
         self._curves[self._metric_index, self._rows, slot] = self.ep_sum
-        self.ep_count += keep.sum(1)
+        self.ep_count.add_(keep.sum(1))
         # episodes starting together in one run take consecutive slots in env order
         order = done.cumsum(1) if self.envs > 1 else done.long()  # (a cumsum is an extern call in the graph)
-        self.ep_slot = torch.where(done, self.n_started[:, None] + order - 1, self.ep_slot)
-        self.n_started += done.sum(1)
+        self.ep_slot.copy_(torch.where(done, self.n_started[:, None] + order - 1, self.ep_slot))
+        self.n_started.add_(done.sum(1))
         restart = self.env.start_states(u[..., k:], nxt) if self._continues else self.env.start_states(u[..., k:])
-        if not torch.compiler.is_compiling():
-            self.last_step = td  # the step's TensorDict (with "next"), for a run's callback
         reset = done.reshape(self.batch)
-        self.state = {
+        state = {
             key: torch.where(
                 reset.reshape(*self.batch, *([1] * (restart.get(key).dim() - len(self.batch)))),
                 restart.get(key),
@@ -409,6 +429,13 @@ class BatchedRunner:
             )
             for key in self.carry_keys
         }
+        if in_place:
+            for key in self.carry_keys:
+                self.state[key].copy_(state[key])
+        else:  # new tensors: the step's TensorDict keeps the state it started from
+            if not torch.compiler.is_compiling():
+                self.last_step = td  # the step's TensorDict (with "next"), for a run's callback
+            self.state = state
         self.ep_len.masked_fill_(done, 0)
         self.ep_sum.masked_fill_(done, 0.0)
 

@@ -6,14 +6,24 @@ import torch
 from test_runner import Walk, gpomdp_learner, ql_learner
 from torch._dynamo.utils import counters
 
-from auv_torchrl.objectives import GPOMDPLoss
+from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
+from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.runner import BatchedRunner, Learner
 
 
-def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None):
+def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop=True):
     learner = learner or (gpomdp_learner(runs) if envs == 1 else ql_learner(runs))
     return BatchedRunner(
-        Walk(), learner, runs=runs, episodes=episodes, seed=5, envs=envs, block=16, compile=compile, fuse=fuse
+        Walk(),
+        learner,
+        runs=runs,
+        episodes=episodes,
+        seed=5,
+        envs=envs,
+        block=16,
+        compile=compile,
+        fuse=fuse,
+        loop=loop,
     )
 
 
@@ -38,15 +48,16 @@ def test_eager_fused_steps_are_the_one_step_path_bit_for_bit(envs, fuse):
     _assert_same(one, res1, fused, resk)
 
 
-@pytest.mark.parametrize("envs", [1, 3])
-def test_compiled_fused_steps_are_one_graph_and_give_the_one_step_numbers(envs):
-    one, fused = _runner(1, envs=envs), _runner(4, envs=envs, compile=True)
+@pytest.mark.parametrize("envs, loop", [(1, True), (3, True), (1, False)])
+def test_compiled_fused_steps_are_one_graph_and_give_the_one_step_numbers(envs, loop):
+    """Looped (the default) or unrolled, the compiled K-step graph gives the eager one-step run's numbers."""
+    one, fused = _runner(1, envs=envs), _runner(4, envs=envs, compile=True, loop=loop)
     counters.clear()
     res1, resk = one.run(), fused.run()
     assert counters["stats"]["unique_graphs"] == 1  # no recompile across calls, blocks or idle runs
     assert resk.steps == res1.steps
     _assert_same(one, res1, fused, resk, rtol=1e-9, atol=1e-12)
-    probe = _runner(4, envs=envs)
+    probe = _runner(4, envs=envs, loop=loop)
     probe.compiled, probe._lrs = True, [[0.05 if envs == 1 else 0.5]]
     n = probe.n_uniforms + probe.env.start_uniforms
     explained = torch._dynamo.explain(probe._steps)(torch.rand(3, envs, 4, n))
@@ -169,12 +180,41 @@ def test_run_steps_with_the_runners_threads_and_restores_the_callers():
         BatchedRunner(Walk(), gpomdp_learner(2), runs=2, episodes=3, threads=0)
 
 
-def test_compiled_runners_past_dynamos_recompile_limit_still_compile(monkeypatch):
+def test_compiled_runners_past_dynamos_recompile_limit_still_compile():
     """Every runner compiles the same code object with its own shapes: with dynamo's limit at 1, a second
     runner of another batch size would silently run eager; the runner lifts the limit while it runs."""
-    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
     counters.clear()
-    for runs in (2, 3):
-        _runner(1, runs=runs, episodes=4, compile=True).run()
+    # (config.patch, not monkeypatch: undoing a monkeypatch deletes the config entry, breaking later tests)
+    with torch._dynamo.config.patch(recompile_limit=1):
+        for runs in (2, 3):
+            _runner(1, runs=runs, episodes=4, compile=True).run()
     assert counters["stats"]["unique_graphs"] == 2
     assert not any("recompile limit" in k for k in counters["unimplemented"])
+
+
+def _nac_learner(runs):
+    policy = LinearGaussian(1, 1, sigma2=0.5, batch_shape=(runs,), dtype=torch.float64)
+    with torch.no_grad():
+        policy.mean.K.fill_(0.3)
+    actor = PolicyActor(policy)
+    # a wide angle test and a short refactorisation period: the actor moves and maintain() runs between chunks
+    loss = NACLoss(actor, QuadraticFeatures(1), epsilon=1.5, maintain_every=8, max_kl=1e-2, step_size=0.05)
+    return Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=0.05))
+
+
+def test_compiled_nac_loop_gives_the_compiled_one_step_numbers():
+    """NAC's Sherman-Morrison critic (its in-graph branch to a fresh inverse, the eager maintain() every 8 steps) run
+    as a compiled 8-step while_loop gives the compiled one-step graph's actor, critic and curves (the loop's body is
+    that step). Against eager NAC the compiled runs part within a few episodes on this toy, at fuse=1 too (the angle
+    test and the inverse's validity amplify rounding), so the reference here is the compiled step."""
+    one = BatchedRunner(Walk(), _nac_learner(3), runs=3, episodes=20, seed=5, block=16, compile=True, loop=False)
+    res1 = one.run()
+    counters.clear()
+    fused = BatchedRunner(Walk(), _nac_learner(3), runs=3, episodes=20, seed=5, block=16, compile=True, fuse=8)
+    resk = fused.run()
+    assert counters["stats"]["unique_graphs"] == 1 and resk.steps == res1.steps
+    assert int(one.learners[0].loss.actor_steps.sum()) > 0  # the actor did move
+    _assert_same(one, res1, fused, resk, rtol=1e-7, atol=1e-10)
+    torch.testing.assert_close(
+        fused.learners[0].loss.lstdq.A_inv, one.learners[0].loss.lstdq.A_inv, rtol=1e-7, atol=1e-10
+    )
