@@ -205,8 +205,9 @@ def _nac_learner(runs):
 def test_compiled_nac_loop_gives_the_compiled_one_step_numbers():
     """NAC's Sherman-Morrison critic (its in-graph branch to a fresh inverse, the eager maintain() every 8 steps) run
     as a compiled 8-step while_loop gives the compiled one-step graph's actor, critic and curves (the loop's body is
-    that step). Against eager NAC the compiled runs part within a few episodes on this toy, at fuse=1 too (the angle
-    test and the inverse's validity amplify rounding), so the reference here is the compiled step."""
+    that step). Against eager NAC the compiled runs part within a few episodes on this toy, at fuse=1 too: its exact w
+    is 0 at the start (|w| ~ 1e-13), so the angle test decides on rounding noise; the reference here is the compiled
+    step, and the cart-pole test below compares with eager."""
     one = BatchedRunner(Walk(), _nac_learner(3), runs=3, episodes=20, seed=5, block=16, compile=True, loop=False)
     res1 = one.run()
     counters.clear()
@@ -217,4 +218,36 @@ def test_compiled_nac_loop_gives_the_compiled_one_step_numbers():
     _assert_same(one, res1, fused, resk, rtol=1e-7, atol=1e-10)
     torch.testing.assert_close(
         fused.learners[0].loss.lstdq.A_inv, one.learners[0].loss.lstdq.A_inv, rtol=1e-7, atol=1e-10
+    )
+
+
+def test_compiled_nac_loop_on_the_cartpole_gives_the_eager_one_step_numbers():
+    """Where w is well above rounding (the cart-pole from stabilising gains, float64), the compiled 8-step NAC loop
+    (library preset's critic: noise feature, KL cap, Sherman-Morrison) follows the eager one-step run: the same
+    angle-test decisions and the gains to 1e-9. (The toy above parts from eager because its exact w is 0 at the
+    start, so its angle test decides on rounding noise.)"""
+    from auv_torchrl.envs import CartPoleEnv, references
+
+    env = CartPoleEnv(max_steps=200, dtype=torch.float64)
+    k = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float64)
+
+    def runner(compile, fuse):
+        policy = LinearGaussian(4, 1, sigma2=0.1, batch_shape=(4,), dtype=torch.float64)
+        with torch.no_grad():
+            policy.mean.K.copy_(k * torch.tensor([0.5, 0.8, 1.2, 1.6], dtype=torch.float64).view(4, 1, 1))
+        actor = PolicyActor(policy)
+        loss = NACLoss(
+            actor, QuadraticFeatures(4), lmbda=0.95, gamma=0.995, epsilon=torch.pi / 180, noise_features=True,
+            max_kl=1e-5, step_size=0.01,
+        )  # fmt: skip
+        learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=0.01))
+        return BatchedRunner(env, learner, runs=4, episodes=50, seed=0, compile=compile, fuse=fuse)
+
+    eager, compiled = runner(False, 1), runner(True, 8)
+    eager.run(until_step=800)
+    compiled.run(until_step=800)
+    assert int(eager.learners[0].loss.actor_steps.min()) > 100  # every run's actor moved many times
+    assert torch.equal(compiled.learners[0].loss.actor_steps, eager.learners[0].loss.actor_steps)
+    torch.testing.assert_close(
+        compiled.learners[0].actor.policy.mean.K, eager.learners[0].actor.policy.mean.K, rtol=1e-9, atol=0
     )
