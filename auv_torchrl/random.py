@@ -5,7 +5,9 @@ whether it runs alone or among 99 others. ``BatchedStreams`` gives every batch e
 ``torch.Generator`` (seeded from ``(seed, element)``) and a block of uniforms drawn from it; an
 element consumes its block only when it draws, so its stream never depends on what the other
 elements do (partial resets included). Generators are touched only when a block runs out, so
-the step path has no Python loop over the batch.
+the step path has no Python loop over the batch. While every element has drawn the same number of
+uniforms (unmasked draws only, the batched runner's case) their blocks are read at one known column:
+a slice, no gather and no host sync.
 """
 
 from __future__ import annotations
@@ -58,6 +60,17 @@ class BatchedStreams:
         self._buf = torch.empty(self.n, self.block, dtype=torch.float64)
         self._pos = torch.full((self.n,), self.block, dtype=torch.long)
         self._offsets = torch.arange(self.block)
+        self._common = self.block  # every element's position in its block when they agree, else None
+
+    def _refill_all(self, p: int) -> None:
+        # _refill of every row at the common position p, the tail moved in one copy
+        tail = self.block - p
+        if tail:
+            self._buf[:, :tail] = self._buf[:, p:].clone()
+        for row, g in zip(self._buf, self._gens):
+            torch.rand(p, generator=g, dtype=torch.float64, out=row[tail:])
+        self._pos.zero_()
+        self._common = 0
 
     def _refill(self, rows: torch.Tensor) -> None:
         # keep the unread tail of each row at its front, fill the rest from the row's own generator
@@ -72,11 +85,25 @@ class BatchedStreams:
 
         With a boolean ``mask`` of shape ``batch_shape`` only the masked elements draw (and advance
         their streams); the others get zeros. The drawing rows are read and advanced with a handful of
-        indexing ops (no per-element work), and the refill check is one host sync.
+        indexing ops (no per-element work), and the refill check is one host sync. Unmasked draws while
+        every element is at the same position (from the seed on, until a masked draw) read one slice with no
+        host sync, into event-major memory (the draws of one event index contiguous over the batch, what a
+        batched step reads); the numbers are the same either way.
         """
         k = math.prod(event_shape)
         if k > self.block:
             raise ValueError(f"uniform: event of {k} draws exceeds the block size {self.block}")
+        if mask is None and self._common is not None:  # the fast path: one slice at the common column
+            if self._common > self.block - k:
+                self._refill_all(self._common)
+            p = self._common
+            # event-major memory: each event index's draws contiguous over the batch, as batched steps read them
+            out = torch.empty(k, self.n, device=self.device, dtype=self.dtype).t().copy_(self._buf[:, p : p + k])
+            # clamped after the cast: rounding is monotone, so this equals clamping the float64 draws first
+            out.clamp_(1e-12, 1 - 1e-12)
+            self._pos += k
+            self._common = p + k
+            return out.reshape(*self.batch_shape, *event_shape)
         if mask is None:
             pos = self._pos
             if self.n and int(pos.max()) > self.block - k:
@@ -84,7 +111,9 @@ class BatchedStreams:
             # strictly inside (0, 1) so that inverse CDFs stay finite
             out = self._buf.gather(1, pos[:, None] + self._offsets[:k]).clamp_(1e-12, 1 - 1e-12)
             self._pos += k
+            self._realign()
         else:
+            self._common = None
             rows = mask.reshape(-1).nonzero().squeeze(-1).cpu()
             out = torch.zeros(self.n, k, dtype=torch.float64).index_copy_(0, rows, self._draw_at(rows, k))
         return out.reshape(*self.batch_shape, *event_shape).to(self.device, self.dtype)
@@ -97,6 +126,7 @@ class BatchedStreams:
         if k > self.block:
             raise ValueError(f"uniform_at: event of {k} draws exceeds the block size {self.block}")
         rows = rows.reshape(-1).cpu()
+        self._common = None
         return self._draw_at(rows, k).reshape(rows.numel(), *event_shape).to(self.device, self.dtype)
 
     def _draw_at(self, rows: torch.Tensor, k: int) -> torch.Tensor:
@@ -111,6 +141,11 @@ class BatchedStreams:
         self._pos.index_copy_(0, rows, pos + k)
         # strictly inside (0, 1) so that inverse CDFs stay finite
         return self._buf.view(-1).take(flat).clamp_(1e-12, 1 - 1e-12)
+
+    def _realign(self) -> None:
+        """Set the common position when every element's agrees (one host sync; off the fast path)."""
+        lo, hi = self._pos.aminmax() if self.n else (torch.tensor(self.block), torch.tensor(self.block))
+        self._common = int(lo) if int(lo) == int(hi) else None
 
     def normal(self, *event_shape: int, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Standard normal draws (inverse CDF of ``uniform``); with a ``mask``, zeros for the other elements."""
@@ -131,3 +166,4 @@ class BatchedStreams:
             g.set_state(s)
         self._buf.copy_(state["buf"])
         self._pos.copy_(state["pos"])
+        self._realign()

@@ -63,3 +63,67 @@ def test_uniform_at_rows_equals_the_masked_draw():
         assert got.shape == (rows.numel(), k)
         assert torch.equal(got, a.uniform(k, mask=mask).reshape(8, k)[rows])
     assert torch.equal(a.uniform(2), b.uniform(2))  # both streams advanced alike
+
+
+def _generator_draws(seed: int, element: int, total: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(run_seed(seed, element))
+    return torch.rand(total, generator=g, dtype=torch.float64).clamp_(1e-12, 1 - 1e-12)
+
+
+def test_each_element_reads_its_own_generator_in_order_on_the_aligned_and_the_gather_paths():
+    # the independent truth: element i's draws, concatenated, are torch.rand from a generator seeded with
+    # run_seed(seed, i), whichever path (aligned slice, gather after a masked draw, refills) served them
+    s = BatchedStreams((2, 3), seed=5, block=8)
+    sizes = (3, 5, 0, 8, 1, 2, 7, 4)
+    got = [s.uniform(k).reshape(6, k) for k in sizes]
+    event = s.uniform(2, 4)
+    assert event[..., 1, 3].is_contiguous()  # the aligned path's event-major layout
+    got.append(event.reshape(6, 8))
+    mask = torch.tensor([[True, False, True], [False, True, False]])
+    masked = s.uniform(3, mask=mask).reshape(6, 3)  # the elements now sit at different positions
+    tail = [s.uniform(k).reshape(6, k) for k in (2, 6, 5)]
+    for i in range(6):
+        row = [g[i] for g in got] + ([masked[i]] if mask.reshape(-1)[i] else []) + [t[i] for t in tail]
+        draws = torch.cat(row)
+        assert torch.equal(draws, _generator_draws(5, i, draws.numel()).float())
+
+
+def test_float64_draws_equal_the_generator_and_a_reload_keeps_the_aligned_path():
+    s = BatchedStreams((4,), seed=9, block=6, dtype=torch.float64)
+    first = torch.cat([s.uniform(4), s.uniform(4)], -1)
+    state = s.state_dict()
+    again = BatchedStreams((4,), seed=0, block=6, dtype=torch.float64)
+    again.load_state_dict(state)
+    rest, rest_again = s.uniform(5), again.uniform(5)
+    assert torch.equal(rest, rest_again)
+    for i in range(4):
+        assert torch.equal(torch.cat([first[i], rest[i]]), _generator_draws(9, i, 13))
+    out = s.uniform(3)
+    kept = out.clone()
+    for _ in range(4):  # refills overwrite the block: the draws returned before must not change
+        s.uniform(5)
+    assert torch.equal(out, kept)
+
+
+def test_unmasked_draws_from_aligned_streams_read_no_tensor_on_the_host():
+    # the batched runner's path: from the seed on every element is at the same position, so neither the read
+    # nor the refill check may call .item()/int()/bool() on a tensor (aten._local_scalar_dense)
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class CountSyncs(TorchDispatchMode):
+        syncs = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func is torch.ops.aten._local_scalar_dense.default:
+                CountSyncs.syncs += 1
+            return func(*args, **(kwargs or {}))
+
+    s = BatchedStreams((3, 4), seed=1, block=16)
+    with CountSyncs():
+        for k in (5, 5, 5, 16, 3):  # crosses refills
+            s.uniform(k)
+    assert CountSyncs.syncs == 0
+    s.uniform(2, mask=torch.ones(3, 4, dtype=torch.bool))
+    with CountSyncs():
+        s.uniform(2)  # after a masked draw the general path runs, with its refill check on the host
+    assert CountSyncs.syncs > 0

@@ -138,3 +138,19 @@ def test_sgd_on_the_loss_gradient_is_the_in_place_update():
     opt.step()
     a.update(obs, td["action"], r, s_next.double().add(0.5).unsqueeze(-1), term)
     torch.testing.assert_close(b.table, a.table, rtol=1e-15, atol=1e-15)  # SGD rounds alpha * td once more
+
+
+def test_the_batched_runners_qlearning_step_is_one_graph_without_host_reads():
+    # what the recipe compiles (6.1): K fused steps of the env, epsilon-greedy actions, the in-graph Q-learning
+    # step and the episode bookkeeping trace to one graph (no break, so no host sync inside it)
+    from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
+    from auv_torchrl.training.runner import BatchedRunner, Learner
+    from auv_torchrl.value import QLearningActor, QLearningLoss
+
+    ql = QLearning((18, 15), (P_MIN, V_MIN), (P_MAX, V_MAX), batch_shape=(2,), streams=BatchedStreams((2,), 0))
+    learner = Learner(QLearningActor(ql), QLearningLoss(ql), torch.optim.SGD([ql.table], lr=ql.alpha))
+    runner = BatchedRunner(MountainCarEnv(), learner, runs=2, envs=3, episodes=5, block=8, fuse=4, compile=False)
+    runner.compiled, runner._lrs = True, [[ql.alpha]]  # the compiled path's in-graph SGD step, traced eagerly
+    u = runner.streams.uniform(8, runner.n_uniforms + runner.env.start_uniforms)
+    explanation = torch._dynamo.explain(runner._steps)(u[:, :, :4])
+    assert explanation.graph_break_count == 0 and explanation.graph_count == 1, explanation.break_reasons
