@@ -235,7 +235,9 @@ class BatchedRunner:
         shape = (runs, envs)
         start = env.start_states(self.streams.uniform(env.start_uniforms).reshape(*self.batch, -1))
         self.carry_keys = list(start.keys(include_nested=True, leaves_only=True))
-        self.state = {k: start.get(k).clone() for k in self.carry_keys}  # owned: a compiled step writes them
+        # owned (a compiled step writes them) and row-major: the streams deliver event-major draws, and a state
+        # with other strides after the first step would recompile the step
+        self.state = {k: start.get(k).clone(memory_format=torch.contiguous_format) for k in self.carry_keys}
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_sum = torch.zeros(len(self.metric_keys), *shape, dtype=torch.float64)
         self.ep_count = torch.zeros(runs, dtype=torch.long)  # recorded episodes per run
