@@ -53,7 +53,7 @@ from auv_torchrl.training.cable import DOFS, sub_policy_mesh
 from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
 from auv_torchrl.training.long_run import long_runs, select_run
 from auv_torchrl.training.plots import plot_learning_curves
-from auv_torchrl.training.report import AlgoResult, write_results
+from auv_torchrl.training.report import AlgoResult, is_full_run, register_algorithms, write_results
 from auv_torchrl.training.runner import STEPS, BatchedRunner, Learner, init_streams
 
 
@@ -227,6 +227,12 @@ def gpomdp_learners(args: Args, runs: int, streams) -> list[Learner]:
         learners.append(Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.gp_alpha)))
     return learners
 
+
+RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)
+STEP2 = "nac_real"
+"""Step 2's result in the summary and the record: sway + yaw reward per long run of every test (6.4.5, fig. 55)."""
+
+register_algorithms(STEP2)
 
 ACTION_KEYS = [f"action_{d}" for d in DOFS]
 DOF_METRICS = {d: f"reward_{d}" for d in DOFS}
@@ -522,6 +528,9 @@ def main(args: Args) -> dict:
         what_was_run=preset_text(args) + what,
         figures=[str(f) for f in figs],
         preset=args.preset,
+        presets=tuple(PRESETS),
+        records=RECORDS,  # the side-by-side rows of the presets' recorded full runs
+        record=is_full_run(args),
     )
     nac = torch.load(out / "nac_step1.pt", weights_only=True)
     io.write_text(
@@ -782,6 +791,14 @@ def run(args: Args, out: Path):
     real = real_learning(args, torch.load(out / "nac_step1.pt", weights_only=True), out)
     layouts = layouts_test(args, real["actor"])
     wall2 = time.perf_counter() - t0
+    results[STEP2] = AlgoResult(
+        real["total"],
+        "sway + yaw reward per long run",
+        False,
+        notes=f"{args.tests} tests x {args.real_runs} long runs, altitude 1.2 m during runs "
+        f"{args.altitude_up_run + 1}-{args.altitude_down_run}, {args.observation} cable sensor (thesis: 5 tests)",
+        bounds=(None, 0),
+    )
     real["altitude_sweep"] = altitude_sweep(args, torch.load(out / "nac_step1.pt", weights_only=True))
     # test 0's adapted policy, the one the layouts test drives, for the robot (mean actions)
     exported = export_policy(real["actor"], out / "policy", run=0)

@@ -34,8 +34,9 @@ def test_two_step_smoke(tmp_path, load_recipe):
     ts = load_recipe("two_step")
     args = select_preset(tiny(ts, tmp_path), ts.PRESETS)
     results, real, layouts, what = ts.run(args, tmp_path)
-    assert set(results) == {"nac_sway", "nac_yaw", "gpomdp_sway", "gpomdp_yaw"}
-    assert all(r.curves.shape == (2, 2) and (r.curves <= 0).all() for r in results.values())
+    assert set(results) == {"nac_sway", "nac_yaw", "gpomdp_sway", "gpomdp_yaw", "nac_real"}
+    assert all(r.curves.shape == (2, 2) and (r.curves <= 0).all() for k, r in results.items() if k != "nac_real")
+    assert np.array_equal(results["nac_real"].curves, real["total"])  # step 2 in the summary and the record
     assert real["total"].shape == (2, 3) and (real["total"] < 0).all()
     assert set(layouts) == {"chicane_left", "chicane_right", "wide_right", "wide_left"}
     step2 = json.loads((tmp_path / "step2.json").read_text())
@@ -58,8 +59,9 @@ def test_two_step_smoke(tmp_path, load_recipe):
     assert step1.count("| nac |") == 4 and step1.count("| gpomdp |") == 4  # checkpoints + runaway rows
 
 
-def test_two_step_main_records_preset_and_sections(tmp_path, load_recipe):
+def test_two_step_main_records_preset_and_sections(tmp_path, load_recipe, monkeypatch):
     ts = load_recipe("two_step")
+    monkeypatch.setattr(ts, "RECORDS", tmp_path / "records")
     summary = ts.main(tiny(ts, tmp_path, preset="thesis"))
     assert summary["preset"] == "thesis" and json.loads((tmp_path / "summary.json").read_text()) == summary
     md = (tmp_path / "report.md").read_text()
@@ -67,6 +69,9 @@ def test_two_step_main_records_preset_and_sections(tmp_path, load_recipe):
     for section in ("## Step 1: NAC vs GPOMDP", "## Step 2 and adaptation", "## Reward vs altitude"):
         assert section in md
     assert (tmp_path / "fig_altitude_sweep.png").stat().st_size > 0
+    row = next(line for line in md.splitlines() if line.startswith("| nac_real | n/a | "))
+    assert row.endswith("| not run |")  # step 2 beside the thesis run; the library preset's column: none recorded
+    assert not (tmp_path / "records").exists()  # a tiny budget is not a full run of the preset: no record
 
 
 def test_two_step_presets(load_recipe):
