@@ -62,8 +62,9 @@ def long_runs(
     steps each turn took, "start": [k, 6] and "end": [k, 6] poses}``.
 
     ``checkpoint`` / ``checkpoint_every`` / ``resume`` / ``until_step`` are ``BatchedRunner.run``'s (a long
-    run split over sessions continues bit for bit); the recorded traces and turns are checkpointed beside
-    it (``<checkpoint>.long_run.pt``).
+    run split over sessions continues bit for bit, with the geometric or the vision observation); the recorded
+    traces, the turns and the env's random state outside its TensorDict (``env.rng_state_dict``: the reality gap's
+    streams, the vision system's render-noise generators) are checkpointed beside it (``<checkpoint>.long_run.pt``).
     """
     if record and compile:
         raise ValueError("record: the compiled runner keeps no step TensorDict; use compile=False to record")
@@ -89,13 +90,13 @@ def long_runs(
             saved = torch.load(side, weights_only=True)
             rows = {name: list(v.unbind(-1)) for name, v in saved["rows"].items()}
             log.extend(saved["turns"])
-            env._streams.load_state_dict(saved["env_streams"])  # the reality gap's measurement noise
+            env.load_rng_state_dict(saved["env_rng"])  # the reality gap's noise, the vision system's render noise
     current = {"count": runner.ep_count.clone(), "altitude": None, "direction": runner.state["direction"].clone()}
 
     def save_side() -> None:
         if side is not None:
             stacked = {name: torch.stack(v, -1) if v else torch.zeros(tests, 0) for name, v in rows.items()}
-            save_torch(side, {"rows": stacked, "turns": log, "env_streams": env._streams.state_dict()})
+            save_torch(side, {"rows": stacked, "turns": log, "env_rng": env.rng_state_dict()})
 
     def step(r: BatchedRunner) -> None:
         if record:

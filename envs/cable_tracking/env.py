@@ -414,6 +414,28 @@ class CableTrackingEnv(EnvBase):
         if self._vision is not None:
             self._vision.seed(int(seed))
 
+    def rng_state_dict(self) -> dict:
+        """The env's random state outside its TensorDict state: the per-element measurement streams (the reality
+        gap's noise, drops and start draws of ``reset``) and, with vision, the render-noise generators. A
+        checkpoint of a run on this env stores it so that the resumed run is the same bit for bit."""
+        state = {"streams": self._streams.state_dict()}
+        if self._vision is not None:
+            state["vision"] = self._vision.state_dict()
+        return state
+
+    def load_rng_state_dict(self, state: dict) -> None:
+        """Restore ``rng_state_dict``'s state (of an env with the same batch and observation mode)."""
+        if not isinstance(state, dict) or "streams" not in state:
+            raise ValueError("state: expected rng_state_dict()'s dict with 'streams'")
+        if ("vision" in state) != (self._vision is not None):
+            raise ValueError(
+                f"state: {'has' if 'vision' in state else 'has no'} vision generators, this env's observation "
+                f"is {self.observation_mode!r}"
+            )
+        self._streams.load_state_dict(state["streams"])
+        if self._vision is not None:
+            self._vision.load_state_dict(state["vision"])
+
     # ---------------------------------------------------------------- the pure API
     def _measure(self, pose: torch.Tensor) -> torch.Tensor:
         """True (Theta, x_g, visible) ``[..., 3]`` of vehicles at ``pose`` ``[..., 6]``."""

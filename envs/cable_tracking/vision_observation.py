@@ -78,6 +78,20 @@ class VisionObservation:
         """Per-element render-noise generators: element i (row-major) from ``run_seed(seed + offset, i)``."""
         self.generators = [torch.Generator().manual_seed(run_seed(int(seed) + _SEED_OFFSET, i)) for i in range(self.n)]
 
+    def state_dict(self) -> dict:
+        """The render-noise generators' states (the filter's state is in the env's state): with the env's streams
+        what a checkpoint needs for a resumed run to see the same images (``CableTrackingEnv.rng_state_dict``)."""
+        return {"generators": torch.stack([g.get_state() for g in self.generators])}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore ``state_dict``'s generator states (one per batch element)."""
+        gens = state.get("generators") if isinstance(state, dict) else None
+        if not isinstance(gens, torch.Tensor) or gens.dim() != 2 or gens.shape[0] != self.n:
+            got = list(gens.shape) if isinstance(gens, torch.Tensor) else type(gens).__name__
+            raise ValueError(f"state: 'generators' must be [{self.n}, k] (one state per element), got {got}")
+        for g, s in zip(self.generators, gens):
+            g.set_state(s.clone())
+
     def specs(self) -> dict:
         """Specs of the state entries (float64, bool, int64)."""
         b = self.batch_size

@@ -17,7 +17,7 @@ from auv_torchrl.training.runner import Learner
 LENGTH, MARGIN = 3.0, 0.5
 
 
-def make_env(tests):
+def make_env(tests, observation="geometric"):
     return CableTrackingEnv(
         make_layout("straight", length_m=LENGTH),
         reward="continuous",
@@ -29,6 +29,7 @@ def make_env(tests):
         seed=3,
         start_heading_deg=10.0,
         start_fraction=0.3,
+        observation=observation,
     )
 
 
@@ -57,8 +58,8 @@ def learners(tests):
     return out
 
 
-def run(tests, runs, **kw):
-    env, ls, turns = make_env(tests), learners(tests), []
+def run(tests, runs, observation="geometric", **kw):
+    env, ls, turns = make_env(tests, observation), learners(tests), []
     runner, traces = long_runs(
         env,
         ls,
@@ -105,13 +106,16 @@ def test_the_mission_turns_at_each_cable_end_and_the_learner_never_sees_a_turn()
     )
 
 
-def test_a_split_long_run_resumes_bit_for_bit(tmp_path):
+@pytest.mark.parametrize("observation", ["geometric", "vision"])
+def test_a_split_long_run_resumes_bit_for_bit(tmp_path, observation):
+    # vision: the filter, ROI and failure counter are env state (in the runner's checkpoint), the render noise's
+    # generators are in the side file (env.rng_state_dict); without them the resumed images would differ
     ck = tmp_path / "ck.pt"
-    _, whole, runner, traces, turns = run(2, 3)
+    _, whole, runner, traces, turns = run(2, 3, observation)
     assert len(turns) >= 2
     first = turns[0]["step"]
-    run(2, 3, checkpoint=ck, until_step=first + 5)  # stopped after the first turn
-    _, resumed, again, traces2, turns2 = run(2, 3, checkpoint=ck, resume=True)
+    run(2, 3, observation, checkpoint=ck, until_step=first + 5)  # stopped after the first turn
+    _, resumed, again, traces2, turns2 = run(2, 3, observation, checkpoint=ck, resume=True)
     assert again.step_count == runner.step_count
     for a, b in zip(whole, resumed):
         for (k, x), y in zip(a.loss.state_dict().items(), b.loss.state_dict().values()):

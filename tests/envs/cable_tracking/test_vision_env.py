@@ -109,6 +109,31 @@ def test_element_numbers_do_not_depend_on_the_batch_and_set_seed_repeats_them():
     assert not torch.equal(b[-1]["vision_x"], other[-1]["vision_x"])
 
 
+def test_rng_state_dict_repeats_the_images_and_checks_its_input():
+    # the render noise (and the gap's measurement noise) of the next steps is fixed by the td and rng_state_dict
+    gap = RealityGap(drop_prob=0.3, seed=1)
+    env = vision_env(3, reality_gap=gap, gap_vision_noise=True)
+    td = steps(env, env.reset(), 3)[-1]
+    saved = env.rng_state_dict()
+    first = steps(env, td.clone(), 4)
+    steps(env, td.clone(), 2)  # the streams move on
+    env.load_rng_state_dict(saved)
+    again = steps(env, td.clone(), 4)
+    for x, y in zip(first, again):
+        for k in ("observation", "vision_x", "vision_P", "vision_failures", "measurement"):
+            assert torch.equal(x[k], y[k]), k
+    with pytest.raises(ValueError, match="vision"):
+        CableTrackingEnv(batch_size=(3,)).load_rng_state_dict(saved)
+    with pytest.raises(ValueError, match="vision"):
+        env.load_rng_state_dict({"streams": saved["streams"]})
+    with pytest.raises(ValueError, match="generators"):
+        env.load_rng_state_dict(
+            {"streams": saved["streams"], "vision": {"generators": saved["vision"]["generators"][:2]}}
+        )
+    with pytest.raises(ValueError, match="streams"):
+        env.load_rng_state_dict({})
+
+
 def test_reality_gap_keeps_the_model_but_not_the_injected_noise():
     gap = RealityGap(theta_noise_deg=30.0, x_g_noise=0.2, drop_prob=0.5, current_mps=0.0, seed=1)
     quiet, noisy = vision_env(4, reality_gap=gap), vision_env(4, reality_gap=gap, gap_vision_noise=True)
