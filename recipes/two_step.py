@@ -236,6 +236,9 @@ register_algorithms(STEP2)
 
 ACTION_KEYS = [f"action_{d}" for d in DOFS]
 DOF_METRICS = {d: f"reward_{d}" for d in DOFS}
+TRUE_METRICS = {f"true_{d}": f"true_reward_{d}" for d in DOFS}
+"""Step 2's per-run rewards on the noise-free camera model (the env's ``true_reward_*``): one metric for the
+geometric and the vision cable sensor (each DoF's ``reward_*`` is on what the sensor reported)."""
 
 K_REF = {"sway": PROPORTIONAL_GAINS[:2], "yaw": PROPORTIONAL_GAINS[2:]}
 """The hand-written proportional controller's gains per sub-policy, the scale a runaway gain is measured against."""
@@ -298,7 +301,10 @@ def step1(args: Args, out: Path):
 
 
 def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
-    """Step 2 and the altitude changes of 6.4.6: online NAC on ``tests`` "real" vehicles in long runs."""
+    """Step 2 and the altitude changes of 6.4.6: online NAC on ``tests`` "real" vehicles in long runs. Per run
+    ``[tests, real_runs]``: the rewards on what the cable sensor reported (``per_dof``, ``total``), the same on the
+    noise-free camera model (``true``: one metric for both sensors), ``steps`` and, with vision, the share of the
+    run's images with a detection (``detection_rate``)."""
     n = args.tests
     env = CableTrackingEnv(
         reward="continuous",
@@ -312,6 +318,7 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
     learners = nac_learners(args, n, None)
     for d, L in zip(DOFS, learners):
         L.loss.load_state_dict(select_run(nac_state[d], nac_state["best"], n))
+    vision = args.observation == "vision"
 
     def altitude(runs_done):  # 1.2 m during runs altitude_up_run .. altitude_down_run - 1 (fig. 55)
         return torch.where((runs_done >= args.altitude_up_run) & (runs_done < args.altitude_down_run), 1.2, 0.8)
@@ -321,16 +328,20 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
         learners,
         runs=args.real_runs,
         seed=args.seed + 7,
-        metrics=DOF_METRICS,
+        metrics=DOF_METRICS | TRUE_METRICS | {"steps": STEPS} | ({"detected": "cable_detected"} if vision else {}),
         action_keys=ACTION_KEYS,
         altitude=altitude,
         record={"theta": ("observation", 0), "x_g": ("observation", 2)},
     )
-    per_dof = {d: c.numpy() for d, c in runner.metrics.items()}
+    metrics = {k: c.numpy() for k, c in runner.metrics.items()}
+    per_dof = {d: metrics[d] for d in DOFS}
     io.save_torch(out / "nac_step2.pt", {d: L.loss.state_dict() for d, L in zip(DOFS, learners)} | {"best": 0})
     return {
         "per_dof": per_dof,
         "total": per_dof["sway"] + per_dof["yaw"],
+        "true": {d: metrics[f"true_{d}"] for d in DOFS} | {"total": metrics["true_sway"] + metrics["true_yaw"]},
+        "steps": metrics["steps"],
+        "detection_rate": metrics["detected"] / metrics["steps"] if vision else None,
         "traces": {k: v.numpy() for k, v in traces.items()},
         "actor": {d: L.actor.policy for d, L in zip(DOFS, learners)},
         "gains": {d: L.actor.policy.K.detach().reshape(n, -1).double().numpy() for d, L in zip(DOFS, learners)},
@@ -813,6 +824,9 @@ def run(args: Args, out: Path):
             "exported_policy": {k: str(v) for k, v in exported.items()},
             "altitude_sweep": {f"{a:g}": v for a, v in real["altitude_sweep"].items()},
             "reward_per_run": {"total": real["total"].tolist(), **{d: v.tolist() for d, v in real["per_dof"].items()}},
+            "true_reward_per_run": {k: v.tolist() for k, v in real["true"].items()},  # noise-free camera model
+            "steps_per_run": real["steps"].tolist(),
+            "detection_rate_per_run": None if real["detection_rate"] is None else real["detection_rate"].tolist(),
             "layouts": {
                 k: {
                     "steps": len(v["theta"]),

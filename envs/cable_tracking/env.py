@@ -27,6 +27,10 @@ Rewards (both always computed; ``reward`` selects which is ``"reward"``):
   The thesis gives no continuous penalty for losing the cable; here the losing step costs the
   last seen state's cost once per remaining step of the episode, so that ending early never
   pays.
+- ``"true_reward_sway"`` / ``"true_reward_yaw"``: the same costs (and loss weight) on the noise-free camera
+  model, at the state reached with its rates over the step: what the robot did, whatever its cable sensor
+  reported (injected noise, or the vision system's errors), so that both sensors' runs are scored alike.
+  With vision, ``"cable_detected"`` (1.0 where this step's image gave a detection) gives the detection rate.
 
 Episodes (6.2.1, 6.4.4): ``max_steps`` (150) steps (``truncated``), or ``terminated`` when the
 reported measurement says the cable is not in the image. Starts: a random point of the cable
@@ -242,7 +246,8 @@ class CableTrackingEnv(EnvBase):
     Keys: the state entries ``state_keys`` (module docstring); ``"observation"`` ``[*B, 4]`` (Theta,
     dTheta/dt, x_g, dx_g/dt); the sub-policies' ``"observation_sway"`` (x_g, dx_g/dt) and
     ``"observation_yaw"`` (Theta, dTheta/dt) ``[*B, 2]``; ``"cable_visible"`` ``[*B, 1]`` bool; per-DoF
-    ``"reward_sway"`` / ``"reward_yaw"`` ``[*B, 1]`` (6.4.2; 0 after a reset); ``"reward"`` and the done
+    ``"reward_sway"`` / ``"reward_yaw"`` ``[*B, 1]`` (6.4.2; 0 after a reset) and their noise-free
+    ``"true_reward_sway"`` / ``"true_reward_yaw"`` (with vision also ``"cable_detected"``); ``"reward"`` and the done
     flags ``[*B, 1]``. Action ``"action"`` ``[*B, 2]`` = (a_sway, a_yaw) in [-1, 1]^2.
 
     Example:
@@ -399,6 +404,9 @@ class CableTrackingEnv(EnvBase):
             cable_visible=flag.clone(),
             reward_sway=vec(1),
             reward_yaw=vec(1),
+            true_reward_sway=vec(1),
+            true_reward_yaw=vec(1),
+            **({} if self._vision is None else {"cable_detected": vec(1)}),
             **{k: self.state_spec[k].clone() for k in self.state_keys},
             shape=b,
             device=dev,
@@ -480,9 +488,15 @@ class CableTrackingEnv(EnvBase):
 
     @staticmethod
     def _observations(
-        measurement: torch.Tensor, visible: torch.Tensor, r_sway: torch.Tensor, r_yaw: torch.Tensor
+        measurement: torch.Tensor,
+        visible: torch.Tensor,
+        r_sway: torch.Tensor,
+        r_yaw: torch.Tensor,
+        true_sway: torch.Tensor,
+        true_yaw: torch.Tensor,
     ) -> dict[str, torch.Tensor]:
-        """The observation entries: a copy of the report (never read back), its per-DoF parts, the rewards."""
+        """The observation entries: a copy of the report (never read back), its per-DoF parts, the rewards (on the
+        report, and on the noise-free camera model: ``true_reward_*``)."""
         obs = measurement.clone()
         return {
             "observation": obs,
@@ -490,6 +504,8 @@ class CableTrackingEnv(EnvBase):
             "cable_visible": visible.unsqueeze(-1),
             "reward_sway": r_sway.unsqueeze(-1),
             "reward_yaw": r_yaw.unsqueeze(-1),
+            "true_reward_sway": true_sway.unsqueeze(-1),
+            "true_reward_yaw": true_yaw.unsqueeze(-1),
         }
 
     def start_states(self, u: torch.Tensor, previous: TensorDictBase | None = None) -> TensorDict:
@@ -562,7 +578,8 @@ class CableTrackingEnv(EnvBase):
             run_completed=torch.zeros((*lead, 1), dtype=torch.bool, device=pose.device),
             altitude=altitude.unsqueeze(-1).clone(),
             step_count=torch.zeros((*lead, 1), dtype=torch.int64, device=pose.device),
-            **self._observations(report, meas[..., 2] > 0, zero, zero.clone()),
+            **self._observations(report, meas[..., 2] > 0, zero, zero.clone(), zero.clone(), zero.clone()),
+            **({} if self._vision is None else {"cable_detected": (meas[..., 2:] > 0).to(pose.dtype)}),
             batch_size=lead,
             device=pose.device,
         )
@@ -609,6 +626,11 @@ class CableTrackingEnv(EnvBase):
         else:
             pose = vehicle.get("pose")
             meas, extra = self._vision.observe(self.layout, pose, (SEABED_DEPTH_M - pose[..., 2]).clamp_min(1e-3), td)
+        # vision: this image's detection (the filter tracks and counted no failure), for the detection rate
+        extra_out = {}
+        if self._vision is not None:
+            detected = extra["vision_tracking"] & (extra["vision_failures"] == 0)
+            extra_out["cable_detected"] = detected.to(dtype)
         gap = self._measurement_gap
         if gap is not None:
             meas = self._perturb(meas, frame)
@@ -630,6 +652,10 @@ class CableTrackingEnv(EnvBase):
         # losing the cable costs the last seen state's cost for every remaining step (module docstring)
         weight = torch.where(lost, (cap - steps + 1).clamp_min(1).to(dtype), 1.0)
         r_sway, r_yaw = -weight * c_sway, -weight * c_yaw
+        # the same costs on the noise-free camera model (the state reached, its rates over this step): one metric
+        # for any cable sensor, the geometric one with injected noise or the vision system (true_reward_*)
+        truth = self.observe(self._measure(vehicle.get("pose"))[..., :2], self._measure(td.get("pose"))[..., :2])
+        t_sway, t_yaw = self.continuous_costs(truth, a)
         reward = discrete if self.reward_mode == "discrete" else r_sway + r_yaw
         return TensorDict(
             **vehicle,
@@ -641,7 +667,8 @@ class CableTrackingEnv(EnvBase):
             run_completed=completed.unsqueeze(-1),
             altitude=td.get("altitude").clone(),
             step_count=count,
-            **self._observations(report, visible, r_sway, r_yaw),
+            **self._observations(report, visible, r_sway, r_yaw, -weight * t_sway, -weight * t_yaw),
+            **extra_out,
             reward=reward.unsqueeze(-1),
             terminated=lost.unsqueeze(-1),
             truncated=truncated.unsqueeze(-1),
