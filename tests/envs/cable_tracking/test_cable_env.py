@@ -135,6 +135,34 @@ def test_continuous_rewards_quadratic_on_state_and_action():
     assert torch.equal(nxt["observation_yaw"], nxt["observation"][:, :2])
 
 
+def test_true_rewards_are_the_costs_of_the_state_reached_on_the_noise_free_camera():
+    # without a reality gap the report is the noise-free camera model: the true cost of the state reached at step
+    # t is the reported cost of the state acted in at step t + 1, but for the action term (a_t against a_t+1)
+    env = CableTrackingEnv(batch_size=(16,), seed=2, reward="continuous")
+    g = torch.Generator().manual_seed(3)
+    td, steps = env.reset(), []
+    for _ in range(6):
+        td["action"] = torch.rand(16, 2, generator=g) * 2 - 1
+        out = env.step(td)
+        steps.append((td["action"].clone(), out["next"]))
+        td = out["next"]
+    for (a, now), (b, later) in zip(steps[:-1], steps[1:]):
+        alive = ~now["done"].squeeze(-1)
+        for i, d in enumerate(("sway", "yaw")):
+            r = 0.01 * (a[:, i] ** 2 - b[:, i] ** 2)
+            truth, reported = now[f"true_reward_{d}"].squeeze(-1), later[f"reward_{d}"].squeeze(-1)
+            torch.testing.assert_close((truth + r)[alive], reported[alive], rtol=1e-6, atol=1e-9)
+    # with the gap's injected noise the reports differ, the truth of the same vehicles does not see the noise
+    gap = RealityGap(theta_noise_deg=10.0, x_g_noise=0.05, drop_prob=0.0, delay_frames=0, current_mps=0.0, seed=1)
+    noisy = CableTrackingEnv(batch_size=(16,), seed=2, reward="continuous", reality_gap=gap)
+    td, reported, truth = noisy.reset(), 0.0, 0.0
+    for _ in range(5):  # the first step is priced on the noise-free start frame, the next ones on noisy reports
+        td = noisy.step(td.set("action", torch.zeros(16, 2)))["next"]
+        reported, truth = reported + td["reward_yaw"], truth + td["true_reward_yaw"]
+    # the noise in Theta and its finite-difference rate (~2.5 rad/s std, clipped at 1) costs ~0.2 a step
+    assert float((truth - reported).mean()) > 0.3 and float((reported < truth).double().mean()) > 0.8
+
+
 def test_cable_lost_where_geometry_says_and_priced():
     # centred and aligned over the straight cable (along world x), full sway to starboard: the cable
     # leaves the image (both edges needed) once the lateral offset passes h W - t / 2

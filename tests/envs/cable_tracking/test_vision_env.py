@@ -109,6 +109,15 @@ def test_element_numbers_do_not_depend_on_the_batch_and_set_seed_repeats_them():
     assert not torch.equal(b[-1]["vision_x"], other[-1]["vision_x"])
 
 
+def test_cable_detected_is_a_detection_of_this_image():
+    env = vision_env(4)
+    for nxt in steps(env, env.reset(), 5):
+        want = nxt["vision_tracking"] & (nxt["vision_failures"] == 0)
+        assert torch.equal(nxt["cable_detected"], want.to(nxt["cable_detected"].dtype))
+    assert bool(nxt["cable_detected"].all())  # the cable in view: every image detected
+    assert "cable_detected" not in CableTrackingEnv(batch_size=(2,)).reset().keys()
+
+
 def test_rng_state_dict_repeats_the_images_and_checks_its_input():
     # the render noise (and the gap's measurement noise) of the next steps is fixed by the td and rng_state_dict
     gap = RealityGap(drop_prob=0.3, seed=1)
