@@ -3,10 +3,10 @@
     .venv/bin/python experiments/issue10/step10_vision_table.py /tmp/v11_ab_geom /tmp/v11_ab_vision [--runs 20]
 
 Per sensor: the reward per long run (sway + yaw) on what the sensor reported and on the noise-free camera model
-(``true_reward_*``, the metric both share), mean over tests of the first 5 runs, of the last 5 of the first ``runs``
-and the least-squares slope over them; runaway tests (the recipe's definition: a run below 10x the test's first
-runs, on the reported reward); steps per run; runs that lost the cable (ended short of a completed run: fewer steps
-than half the median); the vision system's detection rate.
+(``true_reward_*``, the metric both share), mean over tests of runs 1-5, 2-6 (run 1 starts off the cable's line)
+and the last 5 of the first ``runs``, the least-squares slope over them and over runs 2 on; runaway tests (the
+recipe's definition: a run below 10x the test's first runs, on the reported reward); steps per run; runs that lost
+the cable (fewer steps than half the median); the vision system's detection rate.
 """
 
 from __future__ import annotations
@@ -39,7 +39,15 @@ def summarise(path: Path, runs: int | None) -> dict:
     }
     for name, x in (("reported", rep), ("true", true)):
         slopes = [np.polyfit(np.arange(n), row, 1)[0] for row in x] if n >= 2 else [float("nan")]
-        out[name] = (x[:, :k].mean(), x[:, n - k :].mean(), float(np.mean(slopes)), int(sum(s > 0 for s in slopes)))
+        late = [np.polyfit(np.arange(1, n), row[1:], 1)[0] for row in x] if n >= 3 else [float("nan")]
+        out[name] = (
+            x[:, :k].mean(),
+            x[:, 1 : k + 1].mean(),
+            x[:, n - k :].mean(),
+            float(np.mean(slopes)),
+            int(sum(s > 0 for s in slopes)),
+            float(np.mean(late)),
+        )
     out["runaway_tests"] = runaway
     out["steps"] = (float(steps.mean()), int(steps.min()), int(steps.max()))
     out["lost_runs"] = int(lost.sum())
@@ -64,8 +72,8 @@ def main():
     for r in rows:
         cells = []
         for name in ("reported", "true"):
-            f, last, s, up = r[name]
-            cells.append(f"{f:.2f} / {last:.2f} / {s:+.4f} ({up} of {r['tests']})")
+            f, second, last, s, up, late = r[name]
+            cells.append(f"{f:.2f} / {second:.2f} / {last:.2f} / {s:+.4f} ({up} of {r['tests']}) / {late:+.4f}")
         det = "n/a" if r["detection"] is None else f"{r['detection'][0]:.4f}, {r['detection'][1]:.4f}"
         print(
             f"| {r['sensor']} | {r['tests']} x {r['runs']} | {cells[0]} | {cells[1]} | {len(r['runaway_tests'])} of "
