@@ -64,8 +64,8 @@ def main():
     a = ap.parse_args()
     rows = [summarise(Path(p), a.runs) for p in a.outs]
     print(
-        "| sensor | tests x runs | reported: first 5 / last 5 / slope (tests > 0) | true: first 5 / last 5 / slope "
-        "(tests > 0) | runaway tests | steps per run (mean, min, max) | lost runs | detection rate (mean, min) | "
+        "| sensor | tests x runs | reported: runs 1-5 / 2-6 / last 5 / slope (tests > 0) / slope from run 2 | true: "
+        "the same | runaway tests | steps per run (mean, min, max) | lost runs | detection rate (mean, min) | "
         "wall [s] (load) |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
