@@ -649,16 +649,17 @@ def altitude_sweep(args: Args, nac_state: dict) -> dict:
         for d, L in zip(DOFS, nac_learners(args, n, None)):
             L.loss.load_state_dict(select_run(nac_state[d], nac_state["best"], n))
             actors.append(Learner(L.actor))  # acts only: the policy stays the transferred one
-        runner = BatchedRunner(
+        # the mission's long runs (the 180 deg turn between runs), as in step 2: a plain runner would start each
+        # run where the last ended, facing off the cable's end
+        runner, _ = long_runs(
             env,
             actors,
-            runs=n,
-            episodes=args.sweep_runs,
+            runs=args.sweep_runs,
             seed=args.seed + 11,
             metrics=DOF_METRICS | {"steps": STEPS},
             action_keys=ACTION_KEYS,
         )
-        m = {k: v.numpy() for k, v in runner.run().metrics.items()}
+        m = {k: v.numpy() for k, v in runner.metrics.items()}
         m["total"] = m["sway"] + m["yaw"]
         out[alt] = {
             k: (float(v.mean()), float(1.96 * v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan"))

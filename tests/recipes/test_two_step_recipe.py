@@ -118,3 +118,16 @@ def test_positive_start_law_flips_the_signs_of_the_same_draws(load_recipe):
         assert torch.equal(kp, ku.abs()) and (ku < 0).any() and (kp >= 0).all()
     with pytest.raises(ValueError, match="nac_init"):
         ts.nac_learners(ts.Args(nac_init="normal"), 2, None)
+
+
+def test_altitude_sweep_turns_between_runs(tmp_path, load_recipe):
+    """The sweep's long runs go through the mission (the 180 deg turn between runs, as in step 2): every run
+    of the fixed policy lasts the whole run, never starting off the cable's end and losing it at once."""
+    ts = load_recipe("two_step")
+    args = select_preset(tiny(ts, tmp_path), ts.PRESETS)
+    ts.run(args, tmp_path)
+    nac = torch.load(tmp_path / "nac_step1.pt", weights_only=True)
+    # runs long enough to reach the cable's end, where the next run must start turned
+    args.sweep_runs, args.sweep_altitudes, args.real_max_steps = 3, "0.8", 1500
+    steps, half_width = ts.altitude_sweep(args, nac)[0.8]["steps"]
+    assert steps < args.real_max_steps and half_width < 0.1 * steps  # all runs alike: none lost at its start
