@@ -35,7 +35,7 @@ from auv_torchrl.envs.cable_tracking.references import mean_returns, proportiona
 from auv_torchrl.modules import ANN, GaussianHead, PolicyActor
 from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.training.cable import barycentric_sub_policies
-from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -108,7 +108,6 @@ THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPE
 
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
     """Both approximators' learning curves, the reference levels and what was run."""
-    out = Path(args.out)
     env = CableTrackingEnv(batch_size=(args.runs,), reward="discrete")
     refs = {
         "proportional controller": mean_returns(proportional_action, args.reference_starts, args.seed)["reward"],
@@ -129,13 +128,7 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
         runner = BatchedRunner(
             env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile
         )
-        res = runner.run(
-            checkpoint=out / "checkpoints" / f"{name}.pt",
-            checkpoint_every=args.checkpoint_every,
-            resume=args.resume,
-            progress=name if args.progress else False,
-            logger=recipe_logger(args, name),
-        )
+        res = run_learner(runner, args, name)
         walls[name], steps[name] = runner.wall_s, res.steps  # stepping time, summed over resumed sessions
         results[name] = AlgoResult(
             res.curves.numpy(),

@@ -43,7 +43,7 @@ from auv_torchrl.envs import references
 from auv_torchrl.envs.cartpole import CartPoleEnv
 from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
-from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -215,13 +215,7 @@ def main(args: Args) -> dict:
             compile=args.compile,
             fuse=256 if name == "gpomdp" else 8,  # steps per compiled call (NAC: 8 divides maintain_every 1000)
         )
-        res = runner.run(
-            checkpoint=out / "checkpoints" / f"{name}.pt",
-            checkpoint_every=args.checkpoint_every,
-            resume=args.resume,
-            progress=name if args.progress else False,
-            logger=recipe_logger(args, name),
-        )
+        res = run_learner(runner, args, name)
         walls[name] = (runner.wall_s, res.steps)
         K = loss.actor_network.policy.K.detach()[:, 0]
         notes = (

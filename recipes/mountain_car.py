@@ -40,7 +40,7 @@ from auv_torchrl.envs import references
 from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
 from auv_torchrl.modules import ANN, PolicyActor, SoftmaxHead
 from auv_torchrl.objectives import GPOMDPLoss
-from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -206,13 +206,7 @@ def main(args: Args) -> dict:
     results, runs = {}, {}
     for name in algos:
         runner = {"gpomdp": gpomdp, "qlearning": qlearning}[name]()
-        res = runner.run(
-            checkpoint=out / "checkpoints" / f"{name}.pt",
-            checkpoint_every=args.checkpoint_every,
-            resume=args.resume,
-            progress=name if args.progress else False,
-            logger=recipe_logger(args, name),
-        )
+        res = run_learner(runner, args, name)
         if not res.finished:
             raise RuntimeError(f"{name}: stopped before every run had its episodes")
         runs[name] = runner

@@ -50,7 +50,7 @@ from auv_torchrl.export import export_policy
 from auv_torchrl.modules import GaussianHead, LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.cable import DOFS, sub_policy_mesh
-from auv_torchrl.training.cli import apply_preset, parse_args, recipe_logger, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, select_preset
 from auv_torchrl.training.long_run import long_runs, select_run
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, register_algorithms, write_results
@@ -288,13 +288,7 @@ def step1(args: Args, out: Path):
             action_keys=ACTION_KEYS,
             compile=args.compile,
         )
-        res = runner.run(
-            checkpoint=out / "checkpoints" / f"step1_{algo}.pt",
-            checkpoint_every=args.checkpoint_every,
-            resume=args.resume,
-            progress=f"step 1 {algo}" if args.progress else False,
-            logger=recipe_logger(args, f"step1_{algo}"),
-        )
+        res = run_learner(runner, args, f"step1_{algo}", label=f"step 1 {algo}")
         walls[algo] = runner.wall_s  # stepping time, summed over resumed sessions
         curves |= {f"{algo}_{d}": c.numpy() for d, c in res.metrics.items()}
     return curves, {d: L.loss.state_dict() for d, L in zip(DOFS, learners["nac"])}, walls

@@ -119,6 +119,19 @@ def recipe_logger(args, exp_name: str):
     return make_logger(getattr(args, LOG, "none"), Path(args.out) / "logs", exp_name)
 
 
+def run_learner(runner, args, name: str, label: str | None = None):
+    """``runner.run`` as a recipe runs its learner ``name``: checkpoint ``args.out/checkpoints/NAME.pt`` every
+    ``args.checkpoint_every`` steps, ``--resume``, a tqdm bar labelled ``label`` (default ``name``) when
+    ``args.progress``, and ``recipe_logger(args, name)``. Returns the runner's result."""
+    return runner.run(
+        checkpoint=Path(args.out) / "checkpoints" / f"{name}.pt",
+        checkpoint_every=args.checkpoint_every,
+        resume=args.resume,
+        progress=(label or name) if args.progress else False,
+        logger=recipe_logger(args, name),
+    )
+
+
 def apply_preset(args: T, preset: Mapping, flag: str = "quick") -> T:
     """``args`` with ``preset``'s values when ``args.<flag>`` is set, except for the fields the user set:
     those given on the command line (recorded by ``parse_args``) and those that differ from the
