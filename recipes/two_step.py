@@ -294,11 +294,9 @@ def step1(args: Args, out: Path):
     return curves, {d: L.loss.state_dict() for d, L in zip(DOFS, learners["nac"])}, walls
 
 
-def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
-    """Step 2 and the altitude changes of 6.4.6: online NAC on ``tests`` "real" vehicles in long runs. Per run
-    ``[tests, real_runs]``: the rewards on what the cable sensor reported (``per_dof``, ``total``), the same on the
-    noise-free camera model (``true``: one metric for both sensors), ``steps`` and, with vision, the share of the
-    run's images with a detection (``detection_rate``)."""
+def real_vehicles(args: Args, nac_state: dict, **env_options) -> tuple[CableTrackingEnv, list[Learner]]:
+    """The ``tests`` "real" vehicles (``RealityGap``) in long runs (6.4.5), one per test, and step 1's best NAC
+    learner (actor, critic, LSTD-Q statistics) copied onto each; ``env_options`` go to ``CableTrackingEnv``."""
     n = args.tests
     env = CableTrackingEnv(
         reward="continuous",
@@ -307,11 +305,21 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
         reality_gap=RealityGap(seed=args.seed),
         batch_size=(n,),
         seed=args.seed,
-        observation=args.observation,
+        **env_options,
     )
     learners = nac_learners(args, n, None)
     for d, L in zip(DOFS, learners):
         L.loss.load_state_dict(select_run(nac_state[d], nac_state["best"], n))
+    return env, learners
+
+
+def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
+    """Step 2 and the altitude changes of 6.4.6: online NAC on ``tests`` "real" vehicles in long runs. Per run
+    ``[tests, real_runs]``: the rewards on what the cable sensor reported (``per_dof``, ``total``), the same on the
+    noise-free camera model (``true``: one metric for both sensors), ``steps`` and, with vision, the share of the
+    run's images with a detection (``detection_rate``)."""
+    n = args.tests
+    env, learners = real_vehicles(args, nac_state, observation=args.observation)
     vision = args.observation == "vision"
 
     def altitude(runs_done):  # 1.2 m during runs altitude_up_run .. altitude_down_run - 1 (fig. 55)
@@ -628,21 +636,9 @@ def altitude_sweep(args: Args, nac_state: dict) -> dict:
     vehicles at every altitude of ``sweep_altitudes``; the same vehicles and streams at each altitude.
     Returns ``{altitude: {sway, yaw, total, steps: (mean, 95% half-width) over tests x runs}}``."""
     out = {}
-    n = args.tests
     for alt in altitudes(args):
-        env = CableTrackingEnv(
-            reward="continuous",
-            long_run=True,
-            long_run_max_steps=args.real_max_steps,
-            reality_gap=RealityGap(seed=args.seed),
-            batch_size=(n,),
-            seed=args.seed,
-            altitude_m=alt,
-        )
-        actors = []
-        for d, L in zip(DOFS, nac_learners(args, n, None)):
-            L.loss.load_state_dict(select_run(nac_state[d], nac_state["best"], n))
-            actors.append(Learner(L.actor))  # acts only: the policy stays the transferred one
+        env, learners = real_vehicles(args, nac_state, altitude_m=alt)
+        actors = [Learner(L.actor) for L in learners]  # acts only: the policy stays the transferred one
         # the mission's long runs (the 180 deg turn between runs), as in step 2: a plain runner would start each
         # run where the last ended, facing off the cable's end
         runner, _ = long_runs(
