@@ -72,7 +72,7 @@ class Args:
     quick: bool = False
     """the demo preset: a few runs and episodes, 2 tests of a few long runs"""
     resume: bool = False
-    """continue step 1 from the checkpoints in OUT/checkpoints"""
+    """continue step 1 and step 2 from the checkpoints in OUT/checkpoints"""
     sigma2: float = 0.1
     """variance of the Gaussian sub-policies (6.4.2)"""
     nac_lmbda: float = 0.8
@@ -112,6 +112,8 @@ class Args:
     """torch.compile step 1's batched transition, with inductor's C++ wrapper (off in --quick)"""
     checkpoint_every: int = 20_000
     """batched steps between step-1 checkpoints"""
+    step2_checkpoint_every: int = 1_000
+    """batched steps between step-2 checkpoints (a long run with vision is slow: eager rendering and detection)"""
     progress: bool = True
     """tqdm progress bars"""
     preset: str = "library"
@@ -334,6 +336,9 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
         action_keys=ACTION_KEYS,
         altitude=altitude,
         record={"theta": ("observation", 0), "x_g": ("observation", 2)},
+        checkpoint=Path(args.out) / "checkpoints" / f"step2_{args.observation}.pt",
+        checkpoint_every=args.step2_checkpoint_every,
+        resume=args.resume,
     )
     metrics = {k: c.numpy() for k, c in runner.metrics.items()}
     per_dof = {d: metrics[d] for d in DOFS}
