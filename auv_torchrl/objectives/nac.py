@@ -21,8 +21,8 @@ MAINTAIN_EVERY = 1000
 """``NACLoss``'s default ``maintain_every``: transitions between refactorisations of the Sherman-Morrison inverse."""
 
 
-def _kept(A, b, inv, tau, good):
-    """``LSTDQ._solve_inverse``'s branch when every run's inverse is valid: no fresh inverse (an unread placeholder;
+def _kept(A, b, inv, tau, good, keep):
+    """``LSTDQ._solve_inverse``'s branch when every run keeps its inverse: no fresh inverse (an unread placeholder;
     ``torch.cond`` wants outputs that alias no input)."""
     return torch.empty_like(inv), good.clone(), tau.clone()
 
@@ -75,8 +75,10 @@ class LSTDQ(nn.Module):
       is not valid (A numerically singular so far; until it is not, tau is the ``"lu"`` solve's), when an
       update's denominator 1 + d^T A^-1 z is tiny relative to its terms (``sm_rtol``), or when the
       refinement's correction exceeds ``sm_drift`` |tau| (rounding has grown): inside the step's graph,
-      by ``torch.cond``, so those O(D^3) steps are the rare ones. ``refactorise()`` redoes every run's
-      inverse (``NACLoss.maintain``, every ``maintain_every`` transitions). Buffers ``A_inv``, ``inv_ok``,
+      by ``torch.cond``, so those O(D^3) steps are the rare ones. ``refactorise_every`` (``NACLoss``'s
+      ``maintain_every``) rebuilds every run's inverse in that same branch once that many transitions have been
+      accumulated since the last rebuild of all of them (at any fuse, after exactly that many); ``refactorise()``
+      does it at once, e.g. after writing A directly. Buffers ``A_inv``, ``inv_ok``,
       ``refactors`` (in-step refactorisations per run) and ``since_refactorise`` (transitions since
       ``refactorise()``) are in the state_dict; a checkpoint of another solver loads (the inverse is then
       rebuilt from A at the next solve), and this one's loads into another solver.
@@ -106,6 +108,7 @@ class LSTDQ(nn.Module):
         sm_rtol: float = 1e-6,
         sm_drift: float = 1e-4,
         n_noise: int = 0,
+        refactorise_every: int | None = None,
     ):
         super().__init__()
         if int(n_noise) < 0:
@@ -139,6 +142,9 @@ class LSTDQ(nn.Module):
         self.sm_drift = float(sm_drift)
         if not 0 < self.sm_drift < 1:
             raise ValueError(f"sm_drift: must be in (0, 1), got {sm_drift}")
+        if refactorise_every is not None and int(refactorise_every) < 1:
+            raise ValueError(f"refactorise_every: must be >= 1 transitions or None, got {refactorise_every}")
+        self.refactorise_every = None if refactorise_every is None else int(refactorise_every)
         if solver == SHERMAN_MORRISON:
             self.register_buffer("A_inv", torch.zeros(*B, D, D, dtype=torch.float64))
             self.register_buffer("inv_ok", torch.zeros(B, dtype=torch.bool))
@@ -169,7 +175,7 @@ class LSTDQ(nn.Module):
     def refactorise(self) -> None:
         """Sherman-Morrison: A^-1 afresh from A (equilibrated LU, O(D^3)), dropping the rounding the rank-one
         updates have accumulated; where A is numerically singular the solve gives 0 as ``"lu"``'s does. Call it
-        after writing A directly; ``NACLoss.maintain`` calls it every ``maintain_every`` transitions."""
+        after writing A directly (the solve does it itself every ``refactorise_every`` transitions)."""
         if self.solver != SHERMAN_MORRISON:
             return
         inv, ok = self._lu_inverse(*self._factor(self.A.to(torch.float64)))
@@ -188,7 +194,8 @@ class LSTDQ(nn.Module):
         s = (d * u).sum(-1)
         den = 1.0 + s
         ok = self.inv_ok & (den.abs() > self.sm_rtol * (1.0 + s.abs())) & torch.isfinite(den)
-        Ai.sub_(u.unsqueeze(-1) * (v / torch.where(ok, den, 1.0).unsqueeze(-1)).unsqueeze(-2))
+        # (u / den) v^T: D divisions per run (a compiled outer product would redo v / den for every row)
+        Ai.sub_((u / torch.where(ok, den, 1.0).unsqueeze(-1)).unsqueeze(-1) * v.unsqueeze(-2))
         self.inv_ok.copy_(ok)
         self.since_refactorise.add_(1)
 
@@ -238,26 +245,33 @@ class LSTDQ(nn.Module):
         delta = _matvec(Ai, b - _matvec(A, tau))
         tau = tau + delta
         good = self.inv_ok & torch.isfinite(tau).all(-1) & (delta.norm(dim=-1) <= self.sm_drift * tau.norm(dim=-1))
-        operands = (A, b, Ai, tau, good)
+        keep = good  # the runs whose inverse is kept
+        if self.refactorise_every is not None:  # the periodic refactorisation, in the same branch
+            due = self.since_refactorise >= self.refactorise_every
+            keep = good & ~due
+            self.since_refactorise.masked_fill_(due, 0)
+        operands = (A, b, Ai, tau, good, keep)
         if torch.compiler.is_compiling():
-            fresh, ok, tau = torch.cond(good.all(), _kept, self._refactored, operands)
-            self.A_inv.copy_(torch.where(good[..., None, None], Ai, fresh))
-        elif not bool(good.all()):  # eager: the same choice on the host
+            fresh, ok, tau = torch.cond(keep.all(), _kept, self._refactored, operands)
+            self.A_inv.copy_(torch.where(keep[..., None, None], Ai, fresh))
+        elif not bool(keep.all()):  # eager: the same choice on the host
             fresh, ok, tau = self._refactored(*operands)
-            self.A_inv.copy_(torch.where(good[..., None, None], Ai, fresh))
+            self.A_inv.copy_(torch.where(keep[..., None, None], Ai, fresh))
         else:
             ok = good
         self.refactors.add_(~good)
         self.inv_ok.copy_(ok)
         return tau.to(self.z.dtype)
 
-    def _refactored(self, A, b, inv, tau, good):
-        """(fresh A^-1, valid, tau): every run's inverse afresh from A (used where not ``good``), the runs not
-        ``good`` with the ``"lu"`` solve's tau (0 where A is numerically singular, as there)."""
+    def _refactored(self, A, b, inv, tau, good, keep):
+        """(fresh A^-1, valid, tau): every run's inverse afresh from A (used where not ``keep``), the runs not
+        ``good`` with the ``"lu"`` solve's tau (0 where A is numerically singular, as there); a run refactorised
+        only because it was due keeps its refined tau."""
         LU, pivots, row, col, nonsingular = self._factor(A)
         y, solved = self._lu_solution(LU, pivots, row, col, nonsingular, b)
         fresh, inverted = self._lu_inverse(LU, pivots, row, col, nonsingular)
-        return fresh.contiguous(), good | (solved & inverted), torch.where(good.unsqueeze(-1), tau, y)
+        ok = torch.where(keep, good, inverted & (good | solved))
+        return fresh.contiguous(), ok, torch.where(good.unsqueeze(-1), tau, y)
 
     def _factor(self, A: torch.Tensor):
         """Equilibrated LU of A (float64): (LU, pivots, row, col, nonsingular) with R A C = P L U for the exact
@@ -377,9 +391,10 @@ class NACLoss(EpisodicLoss):
         lag: compare w with the solution ``lag`` transitions earlier (1: consecutive, 3.5).
         solver: ``LSTDQ``'s: ``"sherman_morrison"`` (default: A^-1 b from a rank-one-updated inverse, O(D^2) per
             step), ``"lu"`` (the same A^-1 b by LU, O(D^3) per step), ``"ridge"`` (the first, biased experiments).
-        maintain_every: the ``"sherman_morrison"`` critic's periodic refactorisation, every this many transitions
-            (``maintain()``; ``None``: only the in-step ones, on a tiny denominator or drift). The attribute
-            is ``None`` for the other solvers, which need no upkeep.
+        maintain_every: the ``"sherman_morrison"`` critic's periodic refactorisation, every this many transitions,
+            done by the step itself (``LSTDQ(refactorise_every=)``: in the compiled graph, so at any runner
+            ``fuse``); ``None``: only the in-step ones, on a tiny denominator or drift. The attribute is ``None``
+            for the other solvers, which need no upkeep.
         reduction: ``"sum"`` (the thesis's step, default), ``"mean"`` or ``"none"`` (per transition).
         max_kl: a KL trust region on the actor step (a safeguard against runaway from an ill-conditioned
             A^-1 b; not in the thesis, off by default). F = running mean of score score^T per run (the Fisher
@@ -465,6 +480,9 @@ class NACLoss(EpisodicLoss):
         self.register_buffer("actor_steps", torch.zeros(batch_shape, dtype=torch.long))  # angle tests passed, per run
         self.noise_features = bool(noise_features)
         n_noise = _action_size(actor) if self.noise_features else 0
+        if maintain_every is not None and int(maintain_every) < 1:
+            raise ValueError(f"maintain_every: must be >= 1 transitions or None, got {maintain_every}")
+        self.maintain_every = int(maintain_every) if maintain_every is not None and solver == SHERMAN_MORRISON else None
         self.lstdq = LSTDQ(
             n_critic,
             n_per_run(params, batch_shape),
@@ -477,10 +495,8 @@ class NACLoss(EpisodicLoss):
             lag,
             solver=solver,
             n_noise=n_noise,
+            refactorise_every=self.maintain_every,
         )
-        if maintain_every is not None and int(maintain_every) < 1:
-            raise ValueError(f"maintain_every: must be >= 1 transitions or None, got {maintain_every}")
-        self.maintain_every = int(maintain_every) if maintain_every is not None and solver == SHERMAN_MORRISON else None
         self._forget_envs()
         self._init_trust_region(max_kl, fisher_rate, step_size)
 
@@ -539,16 +555,13 @@ class NACLoss(EpisodicLoss):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def maintain(self) -> None:
-        """Periodic upkeep outside the step's graph, for whoever drives ``online_gradient``: every
-        ``maintain_every`` transitions (``None``: never needed) call ``loss.maintain()`` eagerly, e.g. a batched
-        runner every ``maintain_every`` batched steps. For the ``"sherman_morrison"`` critic it refactorises
-        every run's A^-1 from A (``LSTDQ.refactorise``), so the rank-one updates' rounding cannot accumulate
-        past that many transitions; for the other solvers it does nothing. ``forward`` calls it itself."""
-        self.lstdq.refactorise()
-
-    def _maybe_maintain(self) -> None:
-        if self.maintain_every is not None and int(self.lstdq.since_refactorise) >= self.maintain_every:
-            self.maintain()
+        """The runner's upkeep hook (``maintain_every``): refactorise the ``"sherman_morrison"`` critic's A^-1 if
+        ``maintain_every`` transitions have passed since the last time. The step already does this itself (in
+        ``LSTDQ``'s solve, inside the compiled graph), so a runner's call between chunks finds nothing due and costs
+        one host read; for the other solvers it does nothing."""
+        lstdq = self.lstdq
+        if self.maintain_every is not None and int(lstdq.since_refactorise) >= self.maintain_every:
+            lstdq.refactorise()
 
     def reset(self) -> None:
         """Forget the critic's statistics, the episode state and the envs followed (a fresh learner with the same
@@ -639,7 +652,6 @@ class NACLoss(EpisodicLoss):
                 self.lstdq.z.copy_(self.env_z[e])
                 self.episode_ended.copy_(self.env_ended[e])
                 out = self._transition(td, params)
-                self._maybe_maintain()
                 self.env_z.mul_(torch.where(out["stepped"], self.lstdq.beta, 1.0).to(self.env_z))  # 2.53, all envs
                 self.env_z[e] = self.lstdq.z
                 self.env_ended[e] = self.episode_ended
@@ -679,7 +691,6 @@ class NACLoss(EpisodicLoss):
             outs = []
             for td in steps:
                 outs.append(self._transition(td, params))
-                self._maybe_maintain()
 
             def stack(key):  # [*R, T], or [*R] for one transition
                 x = torch.stack([o[key] for o in outs], -1)
