@@ -10,8 +10,8 @@ features + 4 gains, 6.3.3) and 6 (a cable-tracking sub-policy's 4 features + 2 g
 damped double integrator (D = 6), recorded beforehand; the statistics are warmed up first so that the timing
 sees the steady state (a valid inverse; the in-step refactorisations that still happen are counted and
 included). Part 2: NAC on the cart-pole as benchmarks/training.py runs it (N = 100, compiled, the recipe's
-learner) with each solver, run-steps per second, ``loss.maintain()`` called every ``loss.maintain_every`` batched
-steps from the runner's callback. One thread; the machine may be shared, so each time is the best of
+learner) with each solver, run-steps per second (the Sherman-Morrison critic refactorises every ``maintain_every``
+transitions inside its own step). One thread; the machine may be shared, so each time is the best of
 ``--repeats`` and the solvers alternate within a cell: compare the ratios.
 """
 
@@ -118,17 +118,13 @@ def runner_rate(solver: str, n: int, steps: int, repeats: int) -> tuple[float, f
         compile=True,
     )
 
-    def maintain(r):  # what a runner does with a loss that has maintain_every
-        if loss.maintain_every and r.step_count % loss.maintain_every == 0:
-            loss.maintain()
-
     t0 = time.perf_counter()
-    runner.run(until_step=runner.block, callback=maintain)
+    runner.run(until_step=runner.block)
     warm = time.perf_counter() - t0
     best = math.inf
     for _ in range(repeats):
         start, t0 = runner.step_count, time.perf_counter()
-        runner.run(until_step=start + steps, callback=maintain)
+        runner.run(until_step=start + steps)
         best = min(best, time.perf_counter() - t0)
     return n * steps / best, warm
 

@@ -56,7 +56,7 @@ CARTPOLE_EPISODES = 2000
 # (the last full runs took 400000 (GPOMDP) and 394304 (NAC): some run always balances to the cap)
 CARTPOLE_STEPS = CARTPOLE_EPISODES * 200
 # fused steps per compiled call that the recipes pass (recipes/cartpole.py, recipes/mountain_car.py)
-RECIPE_FUSE = {"gpomdp/mountain_car": 256, "gpomdp/cartpole": 256, "nac/cartpole": 8, "qlearning/mountain_car": 1}
+RECIPE_FUSE = {"gpomdp/mountain_car": 256, "gpomdp/cartpole": 256, "nac/cartpole": 256, "qlearning/mountain_car": 1}
 QL_RUNS, QL_ENVS = 10, 1000  # recipes/mountain_car.py's QL: 10 runs, each with 1000 envs feeding its table
 
 

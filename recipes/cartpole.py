@@ -213,7 +213,7 @@ def main(args: Args) -> dict:
             seed=args.seed,
             metrics="return",
             compile=args.compile,
-            fuse=256 if name == "gpomdp" else 8,  # steps per compiled call (NAC: 8 divides maintain_every 1000)
+            fuse=256,  # steps per compiled call (NAC refactorises its inverse inside the graph, at any fuse)
         )
         res = run_learner(runner, args, name)
         walls[name] = (runner.wall_s, res.steps)

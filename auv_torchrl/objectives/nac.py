@@ -194,8 +194,7 @@ class LSTDQ(nn.Module):
         s = (d * u).sum(-1)
         den = 1.0 + s
         ok = self.inv_ok & (den.abs() > self.sm_rtol * (1.0 + s.abs())) & torch.isfinite(den)
-        # (u / den) v^T: D divisions per run (a compiled outer product would redo v / den for every row)
-        Ai.sub_((u / torch.where(ok, den, 1.0).unsqueeze(-1)).unsqueeze(-1) * v.unsqueeze(-2))
+        Ai.sub_(u.unsqueeze(-1) * (v / torch.where(ok, den, 1.0).unsqueeze(-1)).unsqueeze(-2))
         self.inv_ok.copy_(ok)
         self.since_refactorise.add_(1)
 

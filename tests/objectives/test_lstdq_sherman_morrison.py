@@ -254,6 +254,35 @@ def test_maintain_interface_and_forward_maintains_itself():
     assert int(fresh.lstdq.since_refactorise) == 10 % 4
 
 
+def test_periodic_refactorisation_runs_inside_a_compiled_fused_step_every_maintain_every_transitions():
+    """maintain_every = 12 with the runner fusing 16 compiled steps per call (12 divides no chunk boundary): the
+    solve's branch rebuilds A^-1 after exactly every 12 transitions, so the counter reads 112 % 12 after 112
+    steps (the runner's own maintain() between chunks finds nothing due), and the learner follows an eager
+    one-step run whose only refactorisation is an explicit ``refactorise()`` every 12 steps: the same
+    angle-test decisions, the gains to 1e-9."""
+    env = CartPoleEnv(max_steps=200, dtype=torch.float64)
+    k = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float64)
+
+    def runner(compile, fuse, every):
+        policy = LinearGaussian(4, 1, sigma2=0.1, batch_shape=(4,), dtype=torch.float64)
+        with torch.no_grad():
+            policy.mean.K.copy_(k * torch.tensor([0.5, 0.8, 1.2, 1.6], dtype=torch.float64).view(4, 1, 1))
+        actor = PolicyActor(policy)
+        loss = NACLoss(actor, QuadraticFeatures(4), lmbda=0.95, gamma=0.995, noise_features=True, maintain_every=every)
+        learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=0.01))
+        return BatchedRunner(env, learner, runs=4, episodes=50, seed=0, block=16, compile=compile, fuse=fuse)
+
+    fused = runner(True, 16, 12)
+    fused.run(until_step=112)
+    eager = runner(False, 1, None)  # no in-step schedule: the explicit refactorisations below are the only ones
+    eager.run(until_step=112, callback=lambda r: r.step_count % 12 or r.learners[0].loss.lstdq.refactorise())
+    f, e = fused.learners[0].loss, eager.learners[0].loss
+    assert int(f.lstdq.since_refactorise) == int(e.lstdq.since_refactorise) == 112 % 12
+    assert int(e.actor_steps.min()) > 5  # every actor moved
+    assert torch.equal(f.actor_steps, e.actor_steps)
+    torch.testing.assert_close(f.actor_network.policy.mean.K, e.actor_network.policy.mean.K, rtol=1e-9, atol=0)
+
+
 def test_bad_input_still_raises():
     with pytest.raises(ValueError, match="solver"):
         LSTDQ(3, 2, solver="sherman")
