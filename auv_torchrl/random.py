@@ -17,6 +17,7 @@ import math
 import torch
 
 _RUN_STRIDE = 1_000_003
+_ROWS = 64  # elements per tile of the fast path's transposing copy
 
 
 def run_seed(seed: int, run: int) -> int:
@@ -97,8 +98,11 @@ class BatchedStreams:
             if self._common > self.block - k:
                 self._refill_all(self._common)
             p = self._common
-            # event-major memory: each event index's draws contiguous over the batch, as batched steps read them
-            out = torch.empty(k, self.n, device=self.device, dtype=self.dtype).t().copy_(self._buf[:, p : p + k])
+            # event-major memory: each event index's draws contiguous over the batch, as batched steps read them;
+            # copied _ROWS elements at a time (a whole-batch transposing copy misses the cache on every write)
+            out = torch.empty(k, self.n, device=self.device, dtype=self.dtype).t()
+            for i in range(0, self.n, _ROWS):
+                out[i : i + _ROWS].copy_(self._buf[i : i + _ROWS, p : p + k])
             # clamped after the cast: rounding is monotone, so this equals clamping the float64 draws first
             out.clamp_(1e-12, 1 - 1e-12)
             self._pos += k

@@ -19,7 +19,8 @@ steps: each timing's final save would dominate it, QL's streams and curves are ~
 ``torch.compile`` with inductor's C++ wrapper, as ``run`` always does. ``fuse`` is the runner's steps per
 compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``), run by the graph's while_loop (the runner's
 default) or, with ``--unrolled K ...``, also as K steps unrolled (``loop=False``, "unrolled K=..." rows). N runs
-step together as one batch, so run-steps/s = N x batched steps/s. Q-learning's table is timed at N runs of one
+step together as one batch, so run-steps/s = N x batched steps/s (the fixed cost of one ``run`` call, which a recipe
+pays once, is taken out: ``throughput``). Q-learning's table is timed at N runs of one
 env (N <= 100: its tables are 81000 cells per run) and, compiled, at its recipe's shape too (10 runs x 1000
 envs feeding each run's table; env transitions per second), with the time 10 runs x 1e7 episodes (the thesis's
 budget) would take. The compile time (the first call) is measured and reported apart from the rate; the rate is the best
@@ -132,7 +133,10 @@ def throughput(
 ) -> dict:
     """Time ``BatchedRunner.run``: the first call (compilation included: ``warm_up_s``), then the best of
     ``repeats`` timings of ``steps`` batched steps (``run_steps_per_s``, wall clock; ``cpu_run_steps_per_s``
-    from this process's CPU time), and the graphs compiled (1 unless something recompiles)."""
+    from this process's CPU time), and the graphs compiled (1 unless something recompiles). A recipe steps its
+    whole run in one ``run`` call, so the cost of a call that takes no step (``run_call_s``: its setup and the
+    result's copy of the curves, 40 MB for mountain car's 100 x 50000 episodes) is timed apart and taken out of
+    each timing."""
     runner = _runner(case, n, compile, fuse, envs, loop)
     per_step = runner.runs * runner.envs
     steps = max(runner.block, steps // runner.block * runner.block)
@@ -141,14 +145,20 @@ def throughput(
     runner.run(until_step=fuse)
     compile_s = time.perf_counter() - t0
     runner.run(until_step=runner.block)  # the rest of the first uniform block: warm
+    call, call_cpu = math.inf, math.inf
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        runner.run(until_step=runner.step_count)
+        call, call_cpu = min(call, time.perf_counter() - t0), min(call_cpu, time.process_time() - c0)
     best, best_cpu = math.inf, math.inf
     for _ in range(repeats):
         start, t0, c0 = runner.step_count, time.perf_counter(), time.process_time()
         runner.run(until_step=start + steps)
         best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
     return {
-        "run_steps_per_s": per_step * steps / best,
-        "cpu_run_steps_per_s": per_step * steps / best_cpu,
+        "run_steps_per_s": per_step * steps / max(best - call, 1e-9),
+        "cpu_run_steps_per_s": per_step * steps / max(best_cpu - call_cpu, 1e-9),
+        "run_call_s": call,
         "warm_up_s": compile_s,
         "graphs": counters["stats"]["unique_graphs"] - graphs,
     }

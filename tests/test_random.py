@@ -1,6 +1,6 @@
 import torch
 
-from auv_torchrl.random import BatchedStreams, run_seed
+from auv_torchrl.random import _ROWS, BatchedStreams, run_seed
 
 
 def test_element_stream_independent_of_batch_size_and_of_other_elements():
@@ -127,3 +127,13 @@ def test_unmasked_draws_from_aligned_streams_read_no_tensor_on_the_host():
     with CountSyncs():
         s.uniform(2)  # after a masked draw the general path runs, with its refill check on the host
     assert CountSyncs.syncs > 0
+
+
+def test_aligned_draws_of_a_batch_wider_than_one_copy_tile_equal_each_elements_generator():
+    # the aligned path copies its event-major output in tiles of _ROWS elements: 2.5 tiles here, the last one partial
+    n = 2 * _ROWS + _ROWS // 2
+    s = BatchedStreams((n,), seed=3, block=16)
+    draws = torch.cat([s.uniform(5, 2).reshape(n, 10), s.uniform(7).reshape(n, 7)], -1)  # the second refills
+    assert s.uniform(2, 3)[..., 0, 0].is_contiguous()
+    for i in (0, _ROWS - 1, _ROWS, 2 * _ROWS + 1, n - 1):
+        assert torch.equal(draws[i], _generator_draws(3, i, 17).float())

@@ -50,6 +50,9 @@ from tqdm.auto import tqdm
 from ..io import save_torch
 from ..random import BatchedStreams
 
+UNROLL = 4
+"""Default steps per iteration of a long compiled loop (``BatchedRunner(unroll=None)``)."""
+
 STEPS = "steps"
 """The metric that counts an episode's transitions (6.1); any other metric sums a reward key."""
 
@@ -165,6 +168,10 @@ class BatchedRunner:
             time flat in ``fuse``; the step runs without autograd, so a loss must not need a backward, e.g. an actor
             with an analytic score); ``False`` unrolls them (compile time grows with ``fuse``). ``fuse=1`` compiles
             the one step as before.
+        unroll: with ``loop``, batched steps per iteration of the ``while_loop`` (a divisor of ``fuse``): each
+            iteration pays the loop's own cost (a tensor handle per carried tensor, the body's buffers) once for
+            ``unroll`` steps, and the body's compile time grows with it. Default: ``UNROLL`` for loops of at least
+            ``16 UNROLL`` steps, else 1. The numbers do not depend on it.
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
@@ -191,6 +198,7 @@ class BatchedRunner:
         fuse: int = 1,
         threads: int = 1,
         loop: bool = True,
+        unroll: int | None = None,
     ):
         if isinstance(fuse, bool) or not isinstance(fuse, int):
             raise TypeError(f"fuse: expected an int, got {type(fuse).__name__}")
@@ -201,11 +209,17 @@ class BatchedRunner:
             ("block", block),
             ("fuse", fuse),
             ("threads", threads),
+            ("unroll", 1 if unroll is None else unroll),
         ):
             if int(v) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {v}")
         if block % fuse:
             raise ValueError(f"fuse: must divide block ({block}) so that no chunk spans two uniform blocks, got {fuse}")
+        if unroll is None:  # long loops only: the body's compile time grows with its steps
+            unroll = UNROLL if fuse >= 16 * UNROLL and fuse % UNROLL == 0 else 1
+        if fuse % int(unroll):
+            raise ValueError(f"unroll: must divide fuse ({fuse}), got {unroll}")
+        self.unroll = int(unroll)
         self.learners = [learners] if isinstance(learners, Learner) else list(learners)
         if not self.learners or not all(isinstance(L, Learner) for L in self.learners):
             raise TypeError("learners: expected a Learner or a list of them")
@@ -352,15 +366,18 @@ class BatchedRunner:
         """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]``. Compiled with
         ``loop``: one graph whose ``while_loop`` runs one step's subgraph ``steps`` times (compile time flat in
         ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
-        otherwise the steps unrolled."""
+        otherwise the steps unrolled. The loop's body runs ``unroll`` steps."""
         if self.compiled and self.loop and u.shape[2] > 1:
 
+            m = self.unroll if u.shape[2] % self.unroll == 0 else 1
+
             def body(j):
-                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1), in_place=True)
+                for i in range(m):
+                    self._transition(u.index_select(2, (j * m + i).reshape(1)).reshape(*self.batch, -1), in_place=True)
                 return (j + 1,)
 
             with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
-                return while_loop(lambda j: j < u.shape[2], body, (torch.zeros((), dtype=torch.long),))
+                return while_loop(lambda j: j < u.shape[2] // m, body, (torch.zeros((), dtype=torch.long),))
         for j in range(u.shape[2]):
             self._transition(u[:, :, j].reshape(*self.batch, -1))
         return None
