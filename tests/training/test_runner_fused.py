@@ -8,10 +8,10 @@ from torch._dynamo.utils import counters
 
 from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
-from auv_torchrl.training.runner import BatchedRunner, Learner
+from auv_torchrl.training.runner import UNROLL, BatchedRunner, Learner
 
 
-def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop=True):
+def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop=True, unroll=None):
     learner = learner or (gpomdp_learner(runs) if envs == 1 else ql_learner(runs))
     return BatchedRunner(
         Walk(),
@@ -24,6 +24,7 @@ def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop
         compile=compile,
         fuse=fuse,
         loop=loop,
+        unroll=unroll,
     )
 
 
@@ -82,6 +83,20 @@ def test_fused_interrupted_and_resumed_equals_the_uninterrupted_one_step_run(tmp
         _runner(4, episodes=30).run(checkpoint=ck, resume=True)
 
 
+@pytest.mark.parametrize("envs", [1, 3])
+def test_compiled_loop_with_several_steps_per_iteration_gives_the_one_step_numbers(envs):
+    """A while_loop whose body runs 4 steps (of 8 per call: two iterations) reads the uniforms of steps 4 j .. 4 j + 3 in
+    iteration j: the eager one-step run's numbers, one graph."""
+    one, fused = _runner(1, envs=envs), _runner(8, envs=envs, compile=True, unroll=4)
+    long = BatchedRunner(Walk(), gpomdp_learner(3), runs=3, episodes=12, block=256, fuse=256)
+    assert fused.unroll == 4 and long.unroll == UNROLL and _runner(8).unroll == 1  # the default: long loops only
+    counters.clear()
+    res1, resk = one.run(), fused.run()
+    assert counters["stats"]["unique_graphs"] == 1
+    assert resk.steps == res1.steps
+    _assert_same(one, res1, fused, resk, rtol=1e-9, atol=1e-12)
+
+
 def test_fused_arguments_are_checked():
     with pytest.raises(ValueError, match="fuse: must be >= 1"):
         _runner(0)
@@ -89,6 +104,10 @@ def test_fused_arguments_are_checked():
         _runner(2.0)
     with pytest.raises(ValueError, match="fuse: must divide block"):
         _runner(3)
+    with pytest.raises(ValueError, match=r"unroll: must divide fuse \(4\), got 3"):
+        _runner(4, unroll=3)
+    with pytest.raises(ValueError, match="unroll: must be >= 1"):
+        _runner(4, unroll=0)
     r = _runner(4)
     with pytest.raises(ValueError, match="callback: .*fuse=1"):
         r.run(callback=lambda runner: None)
