@@ -50,9 +50,6 @@ from tqdm.auto import tqdm
 from ..io import save_torch
 from ..random import BatchedStreams
 
-UNROLL = 4
-"""Default steps per iteration of a long compiled loop (``BatchedRunner(unroll=None)``)."""
-
 STEPS = "steps"
 """The metric that counts an episode's transitions (6.1); any other metric sums a reward key."""
 
@@ -170,8 +167,7 @@ class BatchedRunner:
             the one step as before.
         unroll: with ``loop``, batched steps per iteration of the ``while_loop`` (a divisor of ``fuse``): each
             iteration pays the loop's own cost (a tensor handle per carried tensor, the body's buffers) once for
-            ``unroll`` steps, and the body's compile time grows with it. Default: ``UNROLL`` for loops of at least
-            ``16 UNROLL`` steps, else 1. The numbers do not depend on it.
+            ``unroll`` steps, but the body's (cold) compile time grows with it. The numbers do not depend on it.
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
@@ -198,10 +194,11 @@ class BatchedRunner:
         fuse: int = 1,
         threads: int = 1,
         loop: bool = True,
-        unroll: int | None = None,
+        unroll: int = 1,
     ):
-        if isinstance(fuse, bool) or not isinstance(fuse, int):
-            raise TypeError(f"fuse: expected an int, got {type(fuse).__name__}")
+        for name, v in (("fuse", fuse), ("unroll", unroll)):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
         for name, v in (
             ("runs", runs),
             ("episodes", episodes),
@@ -209,14 +206,12 @@ class BatchedRunner:
             ("block", block),
             ("fuse", fuse),
             ("threads", threads),
-            ("unroll", 1 if unroll is None else unroll),
+            ("unroll", unroll),
         ):
             if int(v) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {v}")
         if block % fuse:
             raise ValueError(f"fuse: must divide block ({block}) so that no chunk spans two uniform blocks, got {fuse}")
-        if unroll is None:  # long loops only: the body's compile time grows with its steps
-            unroll = UNROLL if fuse >= 16 * UNROLL and fuse % UNROLL == 0 else 1
         if fuse % int(unroll):
             raise ValueError(f"unroll: must divide fuse ({fuse}), got {unroll}")
         self.unroll = int(unroll)

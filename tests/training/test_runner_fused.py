@@ -8,10 +8,10 @@ from torch._dynamo.utils import counters
 
 from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
-from auv_torchrl.training.runner import UNROLL, BatchedRunner, Learner
+from auv_torchrl.training.runner import BatchedRunner, Learner
 
 
-def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop=True, unroll=None):
+def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop=True, unroll=1):
     learner = learner or (gpomdp_learner(runs) if envs == 1 else ql_learner(runs))
     return BatchedRunner(
         Walk(),
@@ -88,8 +88,7 @@ def test_compiled_loop_with_several_steps_per_iteration_gives_the_one_step_numbe
     """A while_loop whose body runs 4 steps (of 8 per call: two iterations) reads the uniforms of steps 4 j .. 4 j + 3 in
     iteration j: the eager one-step run's numbers, one graph."""
     one, fused = _runner(1, envs=envs), _runner(8, envs=envs, compile=True, unroll=4)
-    long = BatchedRunner(Walk(), gpomdp_learner(3), runs=3, episodes=12, block=256, fuse=256)
-    assert fused.unroll == 4 and long.unroll == UNROLL and _runner(8).unroll == 1  # the default: long loops only
+    assert fused.unroll == 4 and _runner(8).unroll == 1  # (the default)
     counters.clear()
     res1, resk = one.run(), fused.run()
     assert counters["stats"]["unique_graphs"] == 1
@@ -108,6 +107,8 @@ def test_fused_arguments_are_checked():
         _runner(4, unroll=3)
     with pytest.raises(ValueError, match="unroll: must be >= 1"):
         _runner(4, unroll=0)
+    with pytest.raises(TypeError, match="unroll: expected an int"):
+        _runner(4, unroll=2.0)
     r = _runner(4)
     with pytest.raises(ValueError, match="callback: .*fuse=1"):
         r.run(callback=lambda runner: None)
