@@ -363,7 +363,6 @@ class BatchedRunner:
         ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
         otherwise the steps unrolled. The loop's body runs ``unroll`` steps."""
         if self.compiled and self.loop and u.shape[2] > 1:
-
             m = self.unroll if u.shape[2] % self.unroll == 0 else 1
 
             def body(j):

@@ -85,8 +85,8 @@ def test_fused_interrupted_and_resumed_equals_the_uninterrupted_one_step_run(tmp
 
 @pytest.mark.parametrize("envs", [1, 3])
 def test_compiled_loop_with_several_steps_per_iteration_gives_the_one_step_numbers(envs):
-    """A while_loop whose body runs 4 steps (of 8 per call: two iterations) reads the uniforms of steps 4 j .. 4 j + 3 in
-    iteration j: the eager one-step run's numbers, one graph."""
+    """A while_loop whose body runs 4 steps (of 8 per call: two iterations) reads the uniforms of steps 4 j .. 4 j + 3
+    in iteration j: the eager one-step run's numbers, one graph."""
     one, fused = _runner(1, envs=envs), _runner(8, envs=envs, compile=True, unroll=4)
     assert fused.unroll == 4 and _runner(8).unroll == 1  # (the default)
     counters.clear()
