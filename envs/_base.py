@@ -17,6 +17,7 @@ its own stream), so that the auto-reset after the step is a choice between two c
 
 from __future__ import annotations
 
+import operator
 import warnings
 
 import torch
@@ -110,9 +111,11 @@ class StartPool:
 
     Row ``i`` holds the uniforms ``streams`` would give element ``i``'s next ``depth`` starts, in stream
     order (in the env's dtype, the first thing ``start_state`` does to them), and ``ptr[i]`` is the first
-    unused one: taking a start (``take``, or a compiled step's ``u.gather`` at ``ptr`` then ``commit``) reads
-    the same numbers as drawing it from the stream would, while the draw itself is a gather with a static
-    shape (a compiled graph needs that; the streams' draws are index lists of a data-dependent size).
+    unused one: taking a start (``take``, or a compiled step's read of slot ``ptr`` then ``commit``) reads
+    the same numbers as drawing it from the stream would, while the draw itself has a static shape (a
+    compiled graph needs that; the streams' draws are index lists of a data-dependent size). ``u`` is a
+    ``[n, depth, k]`` view of a ``[depth, k, n]`` buffer: each slot's uniforms lie contiguous along the
+    batch, so that a compiled step reads them with vector loads.
     ``refill`` moves each row's unused draws to its front and tops it up from the streams (``uniform_at``);
     it runs whenever an element has used them all, so every row always holds an unused draw (the one a
     compiled step reads). Reseeding the streams needs ``clear``.
@@ -120,7 +123,7 @@ class StartPool:
 
     def __init__(self, streams: BatchedStreams, k: int, depth: int, device, dtype: torch.dtype = torch.float64):
         self.streams, self.k, self.depth, self.device = streams, int(k), int(depth), torch.device(device)
-        self.u = torch.zeros(streams.n, self.depth, self.k, dtype=dtype, device=self.device)
+        self.u = torch.zeros(self.depth, self.k, streams.n, dtype=dtype, device=self.device).permute(2, 0, 1)
         self.ptr = torch.full((streams.n,), self.depth, dtype=torch.int64, device=self.device)
         self.refill()
 
@@ -161,6 +164,41 @@ class StartPool:
         self.ptr.copy_(ptr)
         if exhausted:
             self.refill()
+
+
+def _stack_columns(columns: list[torch.Tensor]) -> torch.Tensor:
+    """``[*S, d]`` from ``d`` columns ``[*S]``, column-major: a view of their ``[d, *S]`` stack."""
+    return torch.stack(columns, 0).movedim(0, -1)
+
+
+def _columns_outer(x: torch.Tensor) -> torch.Tensor:
+    """``x`` ``[*S, d]`` column-major (``_stack_columns``' layout): itself if it is, else a copy."""
+    outer = x.movedim(-1, 0)
+    return x if outer.is_contiguous() else outer.contiguous().movedim(0, -1)
+
+
+def _fold_stack_unbind(graph_module: torch.fx.GraphModule) -> None:
+    """Fold ``unbind(stack(xs, d), d)[i]`` into ``xs[i]`` in a traced aten graph (exact: the same tensors)
+    and drop the stacks left unused. Inductor's CPU backend writes every stack into a buffer, so a step that
+    re-stacks the dynamics' next-state columns in another layout would otherwise write the state twice,
+    once with strided stores."""
+    aten = torch.ops.aten
+    graph = graph_module.graph
+    for node in list(graph.nodes):
+        if node.op != "call_function" or node.target is not aten.unbind.int:
+            continue
+        source = node.args[0]
+        if not isinstance(source, torch.fx.Node) or source.target is not aten.stack.default:
+            continue
+        ndim = source.meta["val"].dim()
+        stack_dim = source.args[1] if len(source.args) > 1 else source.kwargs.get("dim", 0)
+        unbind_dim = node.args[1] if len(node.args) > 1 else node.kwargs.get("dim", 0)
+        if stack_dim % ndim != unbind_dim % ndim or any(user.target is not operator.getitem for user in node.users):
+            continue
+        for user in list(node.users):
+            user.replace_all_uses_with(source.args[0][user.args[1]])
+    graph.eliminate_dead_code()
+    graph_module.recompile()
 
 
 class EpisodicEnv(EnvBase):
@@ -384,39 +422,57 @@ class EpisodicEnv(EnvBase):
     def _fused_step(self, state, count, action, u, ptr):
         """The compiled graph of a step on plain tensors, as a flat tuple: ``transition``'s seven outputs
         (``_STEP_KEYS``), the root entries after the restart every element would make from its next start
-        (``u`` at ``ptr``; ``_RESTART_KEYS`` then the cleared flags), the advanced pointers, and the flags
+        (slot ``ptr`` of ``u``; ``_RESTART_KEYS`` then the cleared flags), the advanced pointers, and the flags
         [the input holds a NaN/inf, some element is done, some element has used its last prefetched draw].
         The restart works on the state's columns with the start box's corners as scalars (the numbers of
-        ``start_state``: ``low + (high - low) * u`` in the env's dtype), as the dynamics do."""
+        ``start_state``: ``low + (high - low) * u`` in the env's dtype), as the dynamics do.
+
+        Laid out for inductor's vectorised C++ (``at::vec``) on the batch: the state-sized outputs are
+        column-major (``_columns_outer``; a ``[*B, d]`` view of a ``[d, *B]`` buffer, as ``state`` comes in),
+        the start draw is a chain of selections over the pool's slots (each slot contiguous along the
+        batch) instead of a gather, and the done flags are int32 0/1 inside and int8 out (``_compiled_step``
+        views them as bool): a vectorised loop that loads or stores bools runs a scalar loop per vector in
+        torch 2.13's ``at::vec`` (``Vectorized<bool>`` is the generic one), slower than no vectorisation.
+        """
         next_state, reward, terminated = self.dynamics(state, action)
         count = count + 1
-        truncated = truncation(count, self.max_steps)
-        done = terminated | truncated
-        n, k = u.shape[0], u.shape[2]
+        term = terminated.to(torch.int32)
+        trunc = truncation(count, self.max_steps).to(torch.int32)
+        done = term | trunc
+        n, depth, k = u.shape
         mask = done.reshape(n)
-        draws = u.gather(1, ptr.view(n, 1, 1).expand(n, 1, k)).view(*state.shape[:-1], k).unbind(-1)
+        draws = []
+        for j in range(k):
+            draw = u[:, 0, j]
+            for slot in range(1, depth):
+                draw = torch.where(ptr == slot, u[:, slot, j], draw)
+            draws.append(draw.view(state.shape[:-1]))
         low, width = self._start_box
         columns = next_state.unbind(-1)
-        start = torch.stack([torch.where(done[..., 0], low[j] + width[j] * draws[j], columns[j]) for j in range(k)], -1)
+        restart = done[..., 0] != 0
+        start = _stack_columns([torch.where(restart, low[j] + width[j] * draws[j], columns[j]) for j in range(k)])
+        next_state = _stack_columns(columns)
         observation = self.observe(next_state)
         ptr = ptr + mask
         finite = torch.isfinite(state).all()
         if action.dtype.is_floating_point:
             finite = finite & torch.isfinite(action).all()
-        flags = torch.stack([~finite, mask.any(), (ptr >= u.shape[1]).any()])
-        cleared = [flag & ~done for flag in (done, terminated, truncated)]
+        flags = torch.stack([~finite, restart.any(), (ptr >= depth).any()])
+        cleared = [(flag & ~done).to(torch.int8) for flag in (done, term, trunc)]
+        restart = done != 0
         return (
-            (next_state, count, observation, reward, done, terminated, truncated)
-            + (start, torch.where(done, 0, count), torch.where(done, self.observe(start), observation), *cleared)
-            + (ptr, flags)
+            (next_state, count, observation, reward, done.to(torch.int8), term.to(torch.int8), trunc.to(torch.int8))
+            + (start, torch.where(restart, 0, count), torch.where(restart, self.observe(start), observation))
+            + (*cleared, ptr, flags)
         )
 
     def _build_compiled(self, args):
-        """The fused step compiled for the dtypes and shapes of ``args``: traced to one FX graph (``make_fx``)
-        and compiled by inductor with its C++ wrapper, called without dynamo's per-call frame and guard
-        machinery (what a step at N = 1024 cannot afford); shapes, dtypes and contiguity are checked before
-        every call instead (``_compiled_step``). Falls back to ``torch.compile`` (same graph, same numbers,
-        a slower call) if this torch cannot do it."""
+        """The fused step compiled for the dtypes, shapes and strides of ``args``: traced to one FX graph
+        (``make_fx``), the stacks the graph unbinds again folded away (``_fold_stack_unbind``), and compiled by
+        inductor with its C++ wrapper, called without dynamo's per-call frame and guard machinery (what a step
+        at N = 1024 cannot afford); shapes, dtypes and layouts are fixed before every call instead
+        (``_compiled_step``) and checked by the compiled code. Falls back to ``torch.compile`` (same graph,
+        same numbers, a slower call) if this torch cannot do it."""
         # the start box's corners and widths as numbers, computed in the env's dtype (start_state's rounding)
         self._start_box = (self.start_low.tolist(), (self.start_high - self.start_low).tolist())
         try:
@@ -425,6 +481,7 @@ class EpisodicEnv(EnvBase):
 
             step = lambda state, count, action, u, ptr: self._fused_step(state, count, action, u, ptr)
             graph = make_fx(step, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
+            _fold_stack_unbind(graph)
             return inductor_compile(graph, list(args), options={"cpp_wrapper": True})
         except Exception as error:  # pragma: no cover - depends on the torch version
             warnings.warn(
@@ -436,15 +493,17 @@ class EpisodicEnv(EnvBase):
     def _compiled_step(self, state, count, action):
         """``(next TensorDict, root entries after the restart, advanced pointers, any done, exhausted)`` of one
         compiled step, after the finiteness check (its error names the key, as in eager mode)."""
-        state, count, action = state.contiguous(), count.contiguous(), action.contiguous()
+        state, count, action = _columns_outer(state), count.contiguous(), action.contiguous()
         key = (state.dtype, count.dtype, action.dtype, state.device)
         fn = self._compiled.get(key)
         if fn is None:
             fn = self._compiled[key] = self._build_compiled((state, count, action, self._pool.u, self._pool.ptr))
-        outs = fn(state, count, action, self._pool.u, self._pool.ptr)
+        outs = list(fn(state, count, action, self._pool.u, self._pool.ptr))
         bad, any_done, exhausted = outs[-1].tolist()  # the step's one host sync
         if bad:
             check_finite(state=state, **({"action": action} if action.dtype.is_floating_point else {}))
+        for i in (4, 5, 6, 10, 11, 12):  # the done flags (int8 0/1, see _fused_step)
+            outs[i] = outs[i].view(torch.bool)
         next_td = unchecked_tensordict(dict(zip(_STEP_KEYS, outs[:7])), self.batch_size, self.device)
         return next_td, dict(zip(_RESTART_KEYS + _FLAG_KEYS, outs[7:13])), outs[13], any_done, exhausted
 
