@@ -5,8 +5,8 @@ For each batch size N: our ``MountainCarEnv`` and ``CartPoleEnv`` stepped (a) th
 (``env.step_and_maybe_reset``: ``step`` + ``step_mdp`` + partial resets; for cart-pole also with
 ``CartPoleEnv(compile_step=True)``, one compiled graph per TorchRL step) and (b) through the raw
 ``transition(td)`` with a ``torch.where`` restart of the finished elements (what the batched runner
-does; with ``--compile`` also both in one ``torch.compile`` graph with inductor's C++ wrapper, the runner's
-settings); against gymnasium's
+does; with ``--compile`` also both in one graph on plain tensors compiled by inductor's C++ wrapper without
+dynamo, the path of ``compile_step``); against gymnasium's
 ``MountainCar-v0`` (one env, ``.unwrapped``, reset on termination) and gymnasium's vectorised
 ``CartPole-v1`` (``make_vec(..., vectorization_mode="vector_entry_point")``, N envs, autoreset).
 Random actions (and the raw loop's start states) are drawn before the timed loop. For cart-pole the
@@ -35,6 +35,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from auv_torchrl.envs import CartPoleEnv, MountainCarEnv
+from auv_torchrl.envs._base import compile_tensor_fn, unchecked_tensordict
 from auv_torchrl.io import write_json
 
 CHUNK = 50  # steps between clock reads
@@ -95,12 +96,15 @@ def ours_torchrl(cls, n: int, **kwargs):
 
 def ours_raw(cls, n: int, compiled: bool = False):
     """The raw loop: ``transition(td)`` and the restart of the finished elements from pre-drawn starts
-    (what the batched runner does); ``compiled``: both in one ``torch.compile(dynamic=False)`` graph."""
+    (what the batched runner does); ``compiled``: both in one graph on the state keys' plain tensors, traced
+    and compiled by inductor's C++ wrapper (``compile_tensor_fn``, the path of ``compile_step``), called
+    without dynamo's guards or TensorDicts."""
     env = cls(batch_size=(n,), seed=0)
     actions = _random_actions(env, POOL).unbind(0)
     g = torch.Generator().manual_seed(0)
     starts = env.start_states(torch.rand(POOL, n, env.start_uniforms, generator=g)).select(*env.state_keys)
     starts = starts.unbind(0)
+    td, k = env.reset().select(*env.state_keys), 0
 
     def restart_step(td, action, start):
         out = env.transition(td.set("action", action))
@@ -110,12 +114,33 @@ def ours_raw(cls, n: int, compiled: bool = False):
             nxt.set(key, torch.where(done, start.get(key), out.get(key)))
         return nxt
 
-    step_fn = torch.compile(restart_step, dynamic=False, options={"cpp_wrapper": True}) if compiled else restart_step
-    td, k = env.reset().select(*env.state_keys), 0
+    if not compiled:
+
+        def step():
+            nonlocal td, k
+            td = restart_step(td, actions[k % POOL], starts[k % POOL])
+            k += 1
+
+        return step
+
+    keys, size = env.state_keys, len(env.state_keys)
+
+    def flat_step(action, *tensors):  # (action, *state, *start) -> next state, as plain tensors
+        halves = tensors[:size], tensors[size:]
+        state, start = (unchecked_tensordict(dict(zip(keys, t)), env.batch_size) for t in halves)
+        nxt = restart_step(state, action, start)
+        return tuple(nxt.get(key) for key in keys)
+
+    contiguous = lambda td: tuple(td.get(key).contiguous() for key in keys)  # the layout the graph is compiled for
+    starts = [contiguous(start) for start in starts]
+    state = contiguous(td)
+    fn = compile_tensor_fn(flat_step, (actions[0], *state, *starts[0]), "throughput")
+    if [t.stride() for t in fn(actions[0], *state, *starts[0])] != [t.stride() for t in state]:
+        raise RuntimeError("compiled transition: the next state's layout is not the state's")
 
     def step():
-        nonlocal td, k
-        td = step_fn(td, actions[k % POOL], starts[k % POOL])
+        nonlocal state, k
+        state = fn(actions[k % POOL], *state, *starts[k % POOL])
         k += 1
 
     return step

@@ -201,6 +201,27 @@ def _fold_stack_unbind(graph_module: torch.fx.GraphModule) -> None:
     graph_module.recompile()
 
 
+def compile_tensor_fn(fn, args, what: str = "compile_tensor_fn"):
+    """``fn`` (plain tensors in, a tuple of tensors out, no Python branch on the data) compiled for the dtypes,
+    shapes and strides of ``args``: traced to one aten graph (``make_fx``), the stacks the graph unbinds again
+    folded away (``_fold_stack_unbind``), and compiled by inductor with its C++ wrapper. The result is called
+    without dynamo's per-call frame and guards (what a step at N = 1024 cannot afford): the caller keeps the
+    inputs' dtypes, shapes and layouts (the compiled code checks them and raises otherwise). Falls back, with
+    a warning starting with ``what``, to ``torch.compile`` (same graph, same numbers, a slower call) if this
+    torch cannot do it (``torch._inductor.compile`` and ``make_fx(_allow_non_fake_inputs=True)`` are private)."""
+    try:
+        from torch._inductor import compile as inductor_compile
+        from torch.fx.experimental.proxy_tensor import make_fx
+
+        graph = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
+        _fold_stack_unbind(graph)
+        return inductor_compile(graph, list(args), options={"cpp_wrapper": True})
+    except Exception as error:  # pragma: no cover - depends on the torch version
+        warnings.warn(f"{what}: direct inductor compile failed ({error!r}); using torch.compile", stacklevel=3)
+        compiled = torch.compile(fn, dynamic=False, fullgraph=True)
+        return lambda *a: compiled(*a)
+
+
 class EpisodicEnv(EnvBase):
     """Base of ``MountainCarEnv`` and ``CartPoleEnv``: uniform box starts, step counter, done flags.
 
@@ -467,28 +488,12 @@ class EpisodicEnv(EnvBase):
         )
 
     def _build_compiled(self, args):
-        """The fused step compiled for the dtypes, shapes and strides of ``args``: traced to one FX graph
-        (``make_fx``), the stacks the graph unbinds again folded away (``_fold_stack_unbind``), and compiled by
-        inductor with its C++ wrapper, called without dynamo's per-call frame and guard machinery (what a step
-        at N = 1024 cannot afford); shapes, dtypes and layouts are fixed before every call instead
-        (``_compiled_step``) and checked by the compiled code. Falls back to ``torch.compile`` (same graph,
-        same numbers, a slower call) if this torch cannot do it."""
+        """The fused step compiled for the dtypes, shapes and strides of ``args`` (``compile_tensor_fn``);
+        ``_compiled_step`` fixes the layouts before every call."""
         # the start box's corners and widths as numbers, computed in the env's dtype (start_state's rounding)
         self._start_box = (self.start_low.tolist(), (self.start_high - self.start_low).tolist())
-        try:
-            from torch._inductor import compile as inductor_compile
-            from torch.fx.experimental.proxy_tensor import make_fx
-
-            step = lambda state, count, action, u, ptr: self._fused_step(state, count, action, u, ptr)
-            graph = make_fx(step, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
-            _fold_stack_unbind(graph)
-            return inductor_compile(graph, list(args), options={"cpp_wrapper": True})
-        except Exception as error:  # pragma: no cover - depends on the torch version
-            warnings.warn(
-                f"compile_step: direct inductor compile failed ({error!r}); using torch.compile", stacklevel=3
-            )
-            compiled = torch.compile(self._fused_step, dynamic=False, fullgraph=True)
-            return lambda *a: compiled(*a)
+        step = lambda state, count, action, u, ptr: self._fused_step(state, count, action, u, ptr)
+        return compile_tensor_fn(step, args, "compile_step")
 
     def _compiled_step(self, state, count, action):
         """``(next TensorDict, root entries after the restart, advanced pointers, any done, exhausted)`` of one

@@ -188,3 +188,56 @@ def test_reseeding_between_reset_and_step_reads_the_new_streams():
     a = eager.step_and_maybe_reset(td.clone().set("action", act))[1]
     b = compiled.step_and_maybe_reset(td.clone().set("action", act))[1]
     assert (a == b).all()
+
+
+@pytest.mark.parametrize("batch", [(3, 7), (37,)])
+def test_batch_shapes_and_input_layouts(batch):
+    """Any batch shape (a tail beyond the vector width, two batch dims): the compiled rollout's flags equal the
+    eager env's and its states agree within rounding; a row-major or a column-major state gives the same step
+    (the compiled step is built for one layout and converts the other)."""
+    kw = dict(batch_size=batch, seed=4, max_steps=4)
+    eager, compiled = CartPoleEnv(**kw), CartPoleEnv(compile_step=True, **kw)
+    g = torch.Generator().manual_seed(3)
+    actions = torch.rand(30, *batch, 1, generator=g) * 4 - 2
+    runs = []
+    for env in (eager, compiled):
+        td, out = env.reset(), []
+        for t in range(30):
+            data, td = env.step_and_maybe_reset(td.set("action", actions[t]))
+            out.append(data.clone())
+        runs.append(torch.stack(out, -1))
+    a, b = runs
+    assert int(a["next", "done"].sum()) > 0
+    for key in (("next", "done"), ("next", "terminated"), ("next", "truncated"), ("next", "step_count")):
+        assert torch.equal(a[key], b[key]), key
+    torch.testing.assert_close(a["next", "state"], b["next", "state"], rtol=1e-6, atol=1e-7)
+    td = CartPoleEnv(**kw).reset().set("action", actions[0])
+    row = td.clone().set("state", td["state"].contiguous())
+    col = td.clone().set("state", td["state"].movedim(-1, 0).contiguous().movedim(0, -1))
+    assert row["state"].stride() != col["state"].stride()
+    assert (compiled.step(row)["next"] == compiled.step(col)["next"]).all()
+
+
+def test_compile_tensor_fn_folds_restacked_columns():
+    """compile_tensor_fn gives the eager function's values, and the stack a graph unbinds again is folded away
+    (the columns are used directly); a stack unbound along another dim is kept."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    from auv_torchrl.envs._base import _fold_stack_unbind, compile_tensor_fn
+
+    def fn(x, y):
+        first = torch.stack([x * 2, x + y], -1)  # [n, 2], unbound along the same dim: folded
+        second = torch.stack([x, y], 0)  # [2, n], unbound along dim 1: kept
+        a, b = first.unbind(-1)
+        return a * b, torch.stack(second.unbind(1), 0).sum(0)
+
+    x, y = torch.randn(5, dtype=torch.float64), torch.randn(5, dtype=torch.float64)
+    graph = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(x, y)
+    stacks = lambda: sum(node.target is torch.ops.aten.stack.default for node in graph.graph.nodes)
+    assert stacks() == 3
+    _fold_stack_unbind(graph)
+    assert stacks() == 2
+    want = fn(x, y)
+    for got in (graph(x, y), compile_tensor_fn(fn, (x, y), "compile_step")(x, y)):
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=1e-15, atol=0)
