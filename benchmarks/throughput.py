@@ -35,7 +35,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from auv_torchrl.envs import CartPoleEnv, MountainCarEnv
-from auv_torchrl.envs._base import compile_tensor_fn, unchecked_tensordict
+from auv_torchrl.envs._base import _columns_outer, _stack_columns, compile_tensor_fn, unchecked_tensordict
 from auv_torchrl.io import write_json
 
 CHUNK = 50  # steps between clock reads
@@ -98,7 +98,8 @@ def ours_raw(cls, n: int, compiled: bool = False):
     """The raw loop: ``transition(td)`` and the restart of the finished elements from pre-drawn starts
     (what the batched runner does); ``compiled``: both in one graph on the state keys' plain tensors, traced
     and compiled by inductor's C++ wrapper (``compile_tensor_fn``, the path of ``compile_step``), called
-    without dynamo's guards or TensorDicts."""
+    without dynamo's guards or TensorDicts, the state kept column-major (the restart is then one
+    ``torch.where`` per column: the same numbers)."""
     env = cls(batch_size=(n,), seed=0)
     actions = _random_actions(env, POOL).unbind(0)
     g = torch.Generator().manual_seed(0)
@@ -125,15 +126,23 @@ def ours_raw(cls, n: int, compiled: bool = False):
 
     keys, size = env.state_keys, len(env.state_keys)
 
+    def restart(done, start, value):  # the restart above, per column for [*B, d] entries (column-major out)
+        if value.shape[-1] == 1:
+            return torch.where(done, start, value)
+        pairs = zip(start.unbind(-1), value.unbind(-1))
+        return _stack_columns([torch.where(done[..., 0], s, v) for s, v in pairs])
+
     def flat_step(action, *tensors):  # (action, *state, *start) -> next state, as plain tensors
         halves = tensors[:size], tensors[size:]
         state, start = (unchecked_tensordict(dict(zip(keys, t)), env.batch_size) for t in halves)
-        nxt = restart_step(state, action, start)
-        return tuple(nxt.get(key) for key in keys)
+        out = env.transition(state.set("action", action))
+        return tuple(restart(out.get("done"), start.get(key), out.get(key)) for key in keys)
 
-    contiguous = lambda td: tuple(td.get(key).contiguous() for key in keys)  # the layout the graph is compiled for
-    starts = [contiguous(start) for start in starts]
-    state = contiguous(td)
+    # the layout the graph is compiled for: [*B, d] entries column-major (each column contiguous, what lets
+    # inductor vectorise the step over the batch), [*B, 1] ones contiguous
+    layout = lambda td: tuple(_columns_outer(td.get(key)) for key in keys)
+    starts = [layout(start) for start in starts]
+    state = layout(td)
     fn = compile_tensor_fn(flat_step, (actions[0], *state, *starts[0]), "throughput")
     if [t.stride() for t in fn(actions[0], *state, *starts[0])] != [t.stride() for t in state]:
         raise RuntimeError("compiled transition: the next state's layout is not the state's")

@@ -280,6 +280,8 @@ class EpisodicEnv(EnvBase):
         self._pool = None
         if compile_step:
             self._pool = StartPool(self._streams, self.start_uniforms, _POOL_DEPTH, self.device, dtype)
+            # the state layout the compiled step is built for (_columns_outer's)
+            self._state_strides = _columns_outer(torch.empty(*self.batch_size, self.state_dim, device="meta")).stride()
         self._compiled = {}  # (dtypes, device) -> the compiled step, built on first use
         self._set_seed(seed)
 
@@ -498,7 +500,9 @@ class EpisodicEnv(EnvBase):
     def _compiled_step(self, state, count, action):
         """``(next TensorDict, root entries after the restart, advanced pointers, any done, exhausted)`` of one
         compiled step, after the finiteness check (its error names the key, as in eager mode)."""
-        state, count, action = _columns_outer(state), count.contiguous(), action.contiguous()
+        if state.stride() != self._state_strides:
+            state = _columns_outer(state)
+        count, action = count.contiguous(), action.contiguous()
         key = (state.dtype, count.dtype, action.dtype, state.device)
         fn = self._compiled.get(key)
         if fn is None:
