@@ -10,9 +10,11 @@ training loop (the batched runner, ``torch.compile``) calls directly; ``start_st
 uniforms to start states, and ``_reset`` feeds it from per-element ``BatchedStreams``.
 
 ``compile_step=True`` runs TorchRL's step path (``step``, ``step_and_maybe_reset``, ``rollout``) through one
-``torch.compile`` graph per step: the dynamics, the done flags, the finiteness check of the input, and the
-restart every element would make if it were done (from ``StartPool``, its next start uniforms prefetched from
-its own stream), so that the auto-reset after the step is a choice between two computed values.
+compiled graph per step (``compile_tensor_fn``: make_fx + inductor's C++ wrapper, no dynamo): the dynamics, the
+done flags, the finiteness check of the input, and the restart every element would make if it were done (from
+``StartPool``, its next start uniforms prefetched from its own stream), so that the auto-reset after the step is
+a choice between two computed values. Its state entries are column-major ``[*B, d]`` views (``_columns_outer``),
+what lets inductor vectorise the step over the batch.
 """
 
 from __future__ import annotations
@@ -237,8 +239,8 @@ class EpisodicEnv(EnvBase):
         max_steps: truncation after this many steps (``None``: never truncate).
         seed: seed of the per-element start streams (``None``: drawn from torch's global RNG).
         batch_size, device, dtype: the batch (any shape), device and float dtype of the env.
-        compile_step: run ``step`` / ``step_and_maybe_reset`` (hence ``rollout``) through one
-            ``torch.compile(dynamic=False, fullgraph=True)`` graph per step (see the module docstring):
+        compile_step: run ``step`` / ``step_and_maybe_reset`` (hence ``rollout``) through one compiled
+            graph per step (``compile_tensor_fn``; see the module docstring):
             the same trajectories as eager within rounding (compiled kernels may fuse multiply-adds),
             the same errors for bad input. The first step compiles (seconds). ``transition`` and
             ``start_states`` stay eager either way. Not TorchRL's ``compile=`` (``EnvBase.compile``,
