@@ -85,7 +85,7 @@ class Args:
     """independent QL runs (fewer than the thesis's 100 to fit ~15 minutes)"""
     ql_envs: int = 1000
     """envs feeding each QL run's table"""
-    ql_episodes: int = 10_000_000
+    ql_episodes: int = 5_000_000
     """QL episodes per run, summed over its envs (the thesis needs ~1e7; 10 runs x 1e7 would take ~2x the
     ~15 minutes this preset is sized for)"""
     ql_epsilon: float = 0.3
