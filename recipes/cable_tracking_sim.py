@@ -104,6 +104,10 @@ EVIDENCE = (
     "(experiments/issue10/cable_barycentric.py, README 6.2)"
 )
 THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
+FUSE = {"gpomdp_ann": 16, "gpomdp_barycentric": 1}
+"""Batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop; the numbers are fuse=1's). The barycentric
+learner's sparse update (``index_add_`` into its node values) is lost inside the compiled while_loop (its values
+stay at their start), so it steps one at a time."""
 
 
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
@@ -126,7 +130,14 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
         loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline, baseline_rate=args.baseline_rate or None)
         learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
         runner = BatchedRunner(
-            env, learner, runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile
+            env,
+            learner,
+            runs=args.runs,
+            episodes=args.episodes,
+            seed=args.seed,
+            metrics="return",
+            compile=args.compile,
+            fuse=FUSE[name],
         )
         res = run_learner(runner, args, name)
         walls[name], steps[name] = runner.wall_s, res.steps  # stepping time, summed over resumed sessions

@@ -56,8 +56,9 @@ def long_runs(
     ``altitude(run_count [tests]) -> [tests]`` gives the Keep-Depth target of each test from the runs it
     has completed (6.4.6): set, when it changes, for the running episode (the vehicle moves to it) and the
     next starts. ``record`` ``{name: (key, column)}`` keeps that observation column after every learning
-    step, with ``"run"`` the run index it belongs to; returned ``[tests, steps]`` each (with
-    ``compile=True`` the runner keeps no step TensorDict: ``record`` needs ``compile=False``). ``turns``, a
+    step, with ``"run"`` the run index it belongs to; returned ``[tests, steps]`` each (eager or compiled).
+    ``compile=True`` compiles the runner's step (one graph; the reality gap's noise draws are an opaque op in
+    it, the turns and the altitude changes run eagerly between steps): the eager numbers within rounding. ``turns``, a
     list, gets one entry per turn phase: ``{"step": the runner's step, "tests": [k], "steps": [k] control
     steps each turn took, "start": [k, 6] and "end": [k, 6] poses}``.
 
@@ -66,11 +67,11 @@ def long_runs(
     traces, the turns and the env's random state outside its TensorDict (``env.rng_state_dict``: the reality gap's
     streams, the vision system's render-noise generators) are checkpointed beside it (``<checkpoint>.long_run.pt``).
     """
-    if record and compile:
-        raise ValueError("record: the compiled runner keeps no step TensorDict; use compile=False to record")
     tests = env.batch_size[0]
+    record = record or {}
+    recorder = _Recorder(env, record)
     runner = BatchedRunner(
-        env,
+        recorder,
         learners,
         runs=tests,
         episodes=runs,
@@ -80,7 +81,6 @@ def long_runs(
         block=block,
         compile=compile,
     )
-    record = record or {}
     side = None if checkpoint is None else Path(f"{os.fspath(checkpoint)}.long_run.pt")
     rows = {name: [] for name in (*record, "run")}
     log = [] if turns is None else turns
@@ -100,9 +100,8 @@ def long_runs(
 
     def step(r: BatchedRunner) -> None:
         if record:
-            nxt = r.last_step.get("next")
-            for name, (key, col) in record.items():
-                rows[name].append(nxt.get(key)[:, col].double())
+            for name in record:
+                rows[name].append(recorder.columns[name].clone())
             rows["run"].append(current["count"])
         # a completed run restarts with its direction reversed, where it ended: the mission turns it
         flipped = (r.state["direction"] != current["direction"]).reshape(tests)
@@ -122,6 +121,11 @@ def long_runs(
                 current["altitude"] = target
                 td = env.set_altitude(target, _as_td(r))
                 r.state["altitude"] = td.get("altitude")
+        if compile:  # row-major, as the runner starts: the compiled step's outputs (and a turn's) would recompile it
+            r.state = {
+                k: v if v.is_contiguous() else v.clone(memory_format=torch.contiguous_format)
+                for k, v in r.state.items()
+            }
         if side is not None and r.step_count % checkpoint_every == 0:
             save_side()  # the runner checkpoints after this callback
 
@@ -137,6 +141,26 @@ def long_runs(
     )
     save_side()
     return runner, {name: torch.stack(v, -1) for name, v in rows.items() if v}
+
+
+class _Recorder:
+    """The env as the runner drives it (``start_uniforms``, ``start_states``, ``transition``), its ``transition``
+    also copying the recorded observation columns (``record`` ``{name: (key, column)}``) into ``columns``
+    ``{name: [tests]}`` float64, in place: the same in the eager and the compiled step (whose graph writes them),
+    read by ``long_runs`` after each step."""
+
+    def __init__(self, env, record: dict):
+        self.env, self.record = env, dict(record)
+        self.start_uniforms = env.start_uniforms
+        self.start_states = env.start_states  # (its signature tells the runner that the runs continue)
+        n = env.batch_size[0]
+        self.columns = {name: torch.zeros(n, dtype=torch.float64, device=env.device) for name in self.record}
+
+    def transition(self, td):
+        nxt = self.env.transition(td)
+        for name, (key, col) in self.record.items():
+            self.columns[name].copy_(nxt.get(key)[:, col])
+        return nxt
 
 
 def _as_td(runner: BatchedRunner):

@@ -43,7 +43,7 @@ class Spy(NACLoss):
         return super().online_gradient(td)
 
 
-def learners(tests):
+def learners(tests, spy=True):
     out = []
     gains = {"sway": PROPORTIONAL_GAINS[:2], "yaw": PROPORTIONAL_GAINS[2:]}
     for d in DOFS:
@@ -51,15 +51,16 @@ def learners(tests):
         with torch.no_grad():
             policy.mean.K.copy_(torch.tensor(gains[d], dtype=policy.mean.K.dtype).expand_as(policy.mean.K))
         actor = PolicyActor(policy, in_keys=f"observation_{d}", out_keys=(f"action_{d}", f"action_{d}_log_prob"))
-        loss = Spy(actor, QuadraticFeatures(2))
+        loss = (Spy if spy else NACLoss)(actor, QuadraticFeatures(2))
         loss.set_keys(action=f"action_{d}", reward=f"reward_{d}", observation=f"observation_{d}")
-        loss.seen = []
+        if spy:  # (a compiled step takes a plain NACLoss: the spy's list would recompile it every step)
+            loss.seen = []
         out.append(Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=1e-3)))
     return out
 
 
 def run(tests, runs, observation="geometric", **kw):
-    env, ls, turns = make_env(tests, observation), learners(tests), []
+    env, ls, turns = make_env(tests, observation), learners(tests, spy=not kw.get("compile", False)), []
     runner, traces = long_runs(
         env,
         ls,
@@ -128,6 +129,22 @@ def test_a_split_long_run_resumes_bit_for_bit(tmp_path, observation):
         assert torch.equal(a["end"], b["end"]) and torch.equal(a["steps"], b["steps"])
 
 
-def test_record_needs_the_eager_runner():
-    with pytest.raises(ValueError, match="record"):
-        run(1, 1, compile=True)
+@pytest.mark.timeout(1800)  # (it compiles the NAC + reality-gap step: minutes on a loaded machine)
+def test_compiled_long_runs_on_the_reality_gap_give_the_eager_numbers():
+    # the reality gap's noise draws are an opaque op of the compiled step (no graph break, no guard on the streams'
+    # position): the same draws in the same order, so the same turns, run lengths and rewards within rounding
+    runs = 2
+    env, ls, eager, traces, turns = run(2, runs)
+    env_c, ls_c, compiled, traces_c, turns_c = run(2, runs, compile=True)
+    assert compiled.step_count == eager.step_count
+    assert [t["step"] for t in turns_c] == [t["step"] for t in turns]
+    for a, b in zip(turns, turns_c):
+        assert torch.equal(a["tests"], b["tests"]) and torch.equal(a["steps"], b["steps"])
+    assert torch.equal(traces_c["run"], traces["run"])
+    torch.testing.assert_close(traces_c["theta"], traces["theta"], rtol=0, atol=1e-4)
+    for d in DOFS:
+        torch.testing.assert_close(compiled.metrics[d], eager.metrics[d], rtol=1e-4, atol=1e-5)
+    for a, b in zip(ls, ls_c):
+        torch.testing.assert_close(b.actor.policy.mean.K, a.actor.policy.mean.K, rtol=1e-4, atol=1e-6)
+    # the streams advanced alike: one draw of 3 per learning step in both
+    assert torch.equal(env_c._streams._pos, env._streams._pos) and torch.equal(env_c._streams._buf, env._streams._buf)
