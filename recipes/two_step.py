@@ -109,8 +109,8 @@ class Args:
     reference_starts: int = 1000
     """episodes per reference level (proportional controller, no action)"""
     compile: bool = True
-    """torch.compile the batched step, with inductor's C++ wrapper: step 1's, and the long runs' of step 2 (with the
-    geometric sensor) and of the altitude sweep (off in --quick)"""
+    """torch.compile the batched step, with inductor's C++ wrapper: step 1's and, with the geometric sensor, step 2's
+    long runs (off in --quick; the altitude sweep stays eager: its time is the mission's turns, not the steps)"""
     checkpoint_every: int = 20_000
     """batched steps between step-1 checkpoints"""
     step2_checkpoint_every: int = 1_000
@@ -643,15 +643,9 @@ def altitude_sweep(args: Args, nac_state: dict) -> dict:
     vehicles at every altitude of ``sweep_altitudes``; the same vehicles and streams at each altitude.
     Returns ``{altitude: {sway, yaw, total, steps: (mean, 95% half-width) over tests x runs}}``."""
     out = {}
-    env, learners = real_vehicles(args, nac_state)
-    actors = [Learner(L.actor) for L in learners]  # acts only: the policy stays the transferred one
     for alt in altitudes(args):
-        # the same vehicles, streams and policy at every altitude: one env and one set of actors, reset to their
-        # start (what new ones would be), so that a compiled step is compiled once for the whole sweep
-        env.set_seed(args.seed)
-        env.set_altitude(alt)
-        for d, L in zip(DOFS, learners):
-            L.loss.load_state_dict(select_run(nac_state[d], nac_state["best"], args.tests))
+        env, learners = real_vehicles(args, nac_state, altitude_m=alt)
+        actors = [Learner(L.actor) for L in learners]  # acts only: the policy stays the transferred one
         # the mission's long runs (the 180 deg turn between runs), as in step 2: a plain runner would start each
         # run where the last ended, facing off the cable's end
         runner, _ = long_runs(
@@ -661,7 +655,6 @@ def altitude_sweep(args: Args, nac_state: dict) -> dict:
             seed=args.seed + 11,
             metrics=DOF_METRICS | {"steps": STEPS},
             action_keys=ACTION_KEYS,
-            compile=args.compile,
         )
         m = {k: v.numpy() for k, v in runner.metrics.items()}
         m["total"] = m["sway"] + m["yaw"]
