@@ -43,8 +43,9 @@ def test_a_compiled_transition_draws_the_eager_noise_across_a_refill_without_rec
 
 def test_a_copy_of_the_env_draws_from_its_own_streams_when_compiled():
     env = _env()
+    env.reset()  # (the streams' first block drawn)
     twin = copy.deepcopy(env)
     before = env._streams.state_dict()
     _steps(twin, torch.compile(twin.transition, fullgraph=True), 3)
     assert torch.equal(env._streams._buf, before["buf"]) and torch.equal(env._streams._pos, before["pos"])
-    assert twin._streams._pos.tolist() == [3 + 3 * 3] * 3  # its reset and 3 steps of 3 draws
+    assert twin._streams._pos.tolist() == [3 + 3 + 3 * 3] * 3  # the two resets and 3 steps of 3 draws
