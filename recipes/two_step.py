@@ -275,6 +275,12 @@ def nac_gains(state: dict) -> np.ndarray:
     return state["actor_network.policy.mean.K"].detach().reshape(-1, 2).double().numpy()
 
 
+STEP1_FUSE = {"nac": 8, "gpomdp": 1}
+"""Step 1's batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop; fuse=1's numbers; NAC: 8 divides
+``maintain_every``). The barycentric GPOMDP steps one at a time: its sparse ``index_add_`` update is lost inside the
+compiled while_loop (its node values stay at their start)."""
+
+
 def step1(args: Args, out: Path):
     """NAC and GPOMDP sub-policies in the simulator; returns the per-DoF curves and the NAC losses' states."""
     env = CableTrackingEnv(batch_size=(args.runs,), reward="continuous")
@@ -290,6 +296,7 @@ def step1(args: Args, out: Path):
             metrics=DOF_METRICS,
             action_keys=ACTION_KEYS,
             compile=args.compile,
+            fuse=STEP1_FUSE[algo],
         )
         res = run_learner(runner, args, f"step1_{algo}", label=f"step 1 {algo}")
         walls[algo] = runner.wall_s  # stepping time, summed over resumed sessions
