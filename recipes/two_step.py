@@ -109,7 +109,8 @@ class Args:
     reference_starts: int = 1000
     """episodes per reference level (proportional controller, no action)"""
     compile: bool = True
-    """torch.compile step 1's batched transition, with inductor's C++ wrapper (off in --quick)"""
+    """torch.compile the batched step, with inductor's C++ wrapper: step 1's and, with the geometric sensor, step 2's
+    long runs (off in --quick; the altitude sweep stays eager: its time is the mission's turns, not the steps)"""
     checkpoint_every: int = 20_000
     """batched steps between step-1 checkpoints"""
     step2_checkpoint_every: int = 1_000
@@ -274,6 +275,12 @@ def nac_gains(state: dict) -> np.ndarray:
     return state["actor_network.policy.mean.K"].detach().reshape(-1, 2).double().numpy()
 
 
+STEP1_FUSE = {"nac": 8, "gpomdp": 1}
+"""Step 1's batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop; fuse=1's numbers; NAC: 8 divides
+``maintain_every``). The barycentric GPOMDP steps one at a time: its sparse ``index_add_`` update is lost inside the
+compiled while_loop (its node values stay at their start)."""
+
+
 def step1(args: Args, out: Path):
     """NAC and GPOMDP sub-policies in the simulator; returns the per-DoF curves and the NAC losses' states."""
     env = CableTrackingEnv(batch_size=(args.runs,), reward="continuous")
@@ -289,6 +296,7 @@ def step1(args: Args, out: Path):
             metrics=DOF_METRICS,
             action_keys=ACTION_KEYS,
             compile=args.compile,
+            fuse=STEP1_FUSE[algo],
         )
         res = run_learner(runner, args, f"step1_{algo}", label=f"step 1 {algo}")
         walls[algo] = runner.wall_s  # stepping time, summed over resumed sessions
@@ -339,6 +347,7 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
         checkpoint=Path(args.out) / "checkpoints" / f"step2_{args.observation}.pt",
         checkpoint_every=args.step2_checkpoint_every,
         resume=args.resume,
+        compile=args.compile and not vision,  # the vision system (OpenCV) runs eagerly
     )
     metrics = {k: c.numpy() for k, c in runner.metrics.items()}
     per_dof = {d: metrics[d] for d in DOFS}
