@@ -106,8 +106,7 @@ EVIDENCE = (
 THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
 FUSE = {"gpomdp_ann": 16, "gpomdp_barycentric": 1}
 """Batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop; the numbers are fuse=1's). The barycentric
-learner's sparse update (``index_add_`` into its node values) is lost inside the compiled while_loop (its values
-stay at their start), so it steps one at a time."""
+learner steps one at a time, as in its recorded full run."""
 
 
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
