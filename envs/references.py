@@ -15,6 +15,7 @@ Every number is a Monte-Carlo estimate from the same torch ``transition`` the en
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -38,6 +39,23 @@ class Estimate(NamedTuple):
     stderr: float
 
 
+def _one_thread(fn: Callable) -> Callable:
+    """Run ``fn`` on one intra-op thread (restored after): its ops are elementwise over ~1e5 states, too
+    small to split, and on a shared machine a second thread mostly waits for a busy core."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+
+    return wrapper
+
+
+@_one_thread
 def _monte_carlo(env, policy: Callable, value: str, n: int, seed: int) -> Estimate:
     """Mean episode length (``value="steps"``) or return (``"return"``) of ``policy`` over ``n`` starts.
 
@@ -91,6 +109,7 @@ class MountainCarValueIteration:
     through the exact dynamics.
     """
 
+    @_one_thread
     def __init__(self, n_p: int = 301, n_v: int = 301, tol: float = 1e-6, max_iters: int = 2000):
         self.env = _mountain_car()
         self.n_p, self.n_v = int(n_p), int(n_v)

@@ -131,3 +131,25 @@ def test_value_iteration_interpolates_as_scipy():
     rng = np.random.default_rng(0)
     s = np.stack([rng.uniform(-1.2, 0.5, 500), rng.uniform(-0.07, 0.07, 500)], -1)
     np.testing.assert_allclose(vi.value(torch.as_tensor(s)).numpy(), truth(s), rtol=1e-12, atol=1e-9)
+
+
+def test_references_run_on_one_thread_and_restore_the_callers(monkeypatch):
+    """The Monte-Carlo estimates and the value iteration run single-threaded (elementwise ops over ~1e5
+    states), whatever the caller's thread count, which they leave as it was."""
+    seen = []
+    base_policy = ref.MountainCarValueIteration.policy
+
+    def spy(self, s, generator=None):
+        seen.append(torch.get_num_threads())
+        return base_policy(self, s, generator)
+
+    monkeypatch.setattr(ref.MountainCarValueIteration, "policy", spy)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        vi = ref.MountainCarValueIteration(21, 21)
+        ref._monte_carlo(ref._mountain_car(), vi.policy, "steps", 64, 0)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+    assert seen and set(seen) == {1}
