@@ -9,9 +9,10 @@ features + 4 gains, 6.3.3) and 6 (a cable-tracking sub-policy's 4 features + 2 g
 ``torch.compile(dynamic=False)``. The transitions are a fixed policy's on the linear cart-pole (D = 15) or on a
 damped double integrator (D = 6), recorded beforehand; the statistics are warmed up first so that the timing
 sees the steady state (a valid inverse; the in-step refactorisations that still happen are counted and
-included). Part 2: NAC on the cart-pole as benchmarks/training.py runs it (N = 100, compiled, the recipe's
-learner) with each solver, run-steps per second (the Sherman-Morrison critic refactorises every ``maintain_every``
-transitions inside its own step). One thread; the machine may be shared, so each time is the best of
+included). Part 2: NAC on the cart-pole as recipes/cartpole.py's full preset runs it (N = 100, the library
+preset's learner, compiled, 256 steps per call) with each solver, run-steps per second and the first call
+(compilation included; ``run`` compiles with inductor's C++ wrapper; the Sherman-Morrison critic refactorises every
+``maintain_every`` transitions inside its own step). One thread; the machine may be shared, so each time is the best of
 ``--repeats`` and the solvers alternate within a cell: compare the ratios.
 """
 
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from auv_torchrl.envs import references
 from auv_torchrl.envs.cartpole import CartPoleEnv
 from auv_torchrl.io import write_json
 from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
@@ -103,30 +105,53 @@ def step_times(n: int, D: int, steps: int, repeats: int, warm: int) -> dict:
     }
 
 
-def runner_rate(solver: str, n: int, steps: int, repeats: int) -> tuple[float, float]:
-    """NAC cart-pole run-steps/s through the compiled BatchedRunner (benchmarks/training.py's learner) and the
-    warm-up (first block of steps, compilation included) in seconds."""
+FUSE = 256  # recipes/cartpole.py's steps per compiled call
+
+
+def runner_rate(solver: str, n: int, steps: int, repeats: int) -> dict:
+    """NAC cart-pole through the compiled ``BatchedRunner`` as recipes/cartpole.py's full preset runs it (the
+    library preset's learner: gamma 0.995, lambda 0.95, the noise feature, the KL cap 1e-5; starts K = c K*,
+    c ~ U(0.4, 2.0); ``FUSE`` steps per call) with ``solver``: run-steps per second (wall clock and from this
+    process's CPU time) and the first call's seconds (compilation included)."""
     torch._dynamo.reset()
-    actor = PolicyActor(LinearGaussian(4, 1, batch_shape=(n,), streams=init_streams(n, 0)))
-    loss = NACLoss(actor, QuadraticFeatures(4), lmbda=0.8, gamma=0.95, beta=0.9, epsilon=math.pi / 180, solver=solver)
+    env = CartPoleEnv(max_steps=200)
+    actor = PolicyActor(LinearGaussian(4, 1, sigma2=0.1, batch_shape=(n,)))
+    k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
+    with torch.no_grad():
+        actor.policy.mean.K.copy_(k_lqr * (0.4 + 1.6 * init_streams(n, 0).uniform(1, 1)))
+    loss = NACLoss(
+        actor,
+        QuadraticFeatures(4),
+        lmbda=0.95,
+        gamma=0.995,
+        beta=0.9,
+        epsilon=math.pi / 180,
+        solver=solver,
+        max_kl=1e-5,
+        fisher_rate=1e-3,
+        step_size=0.01,
+        noise_features=True,
+    )
     runner = BatchedRunner(
-        CartPoleEnv(),
+        env,
         Learner(actor, loss, torch.optim.SGD(loss.online_parameters(), lr=0.01)),
         runs=n,
         episodes=2000,
         metrics="return",
         compile=True,
+        fuse=FUSE,
     )
-
+    steps = max(FUSE, steps // FUSE * FUSE)
     t0 = time.perf_counter()
-    runner.run(until_step=runner.block)
-    warm = time.perf_counter() - t0
-    best = math.inf
+    runner.run(until_step=FUSE)
+    first = time.perf_counter() - t0
+    runner.run(until_step=runner.block)  # the rest of the first uniform block
+    best, best_cpu = math.inf, math.inf
     for _ in range(repeats):
-        start, t0 = runner.step_count, time.perf_counter()
+        start, t0, c0 = runner.step_count, time.perf_counter(), time.process_time()
         runner.run(until_step=start + steps)
-        best = min(best, time.perf_counter() - t0)
-    return n * steps / best, warm
+        best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
+    return {"run_steps_per_s": n * steps / best, "cpu_run_steps_per_s": n * steps / best_cpu, "first_call_s": first}
 
 
 def main() -> None:
@@ -137,7 +162,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--warm", type=int, default=300, help="transitions before timing (past the start)")
     ap.add_argument("--runner-runs", type=int, default=100)
-    ap.add_argument("--runner-steps", type=int, default=1024, help="batched steps per runner timing")
+    ap.add_argument(
+        "--runner-steps", type=int, default=8 * FUSE, help="batched steps per runner timing (whole fused calls)"
+    )
     ap.add_argument("--no-runner", action="store_true", help="skip part 2")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "lstdq.json"))
     args = ap.parse_args()
@@ -160,17 +187,13 @@ def main() -> None:
         "lstdq_step": rows,
     }
     if not args.no_runner:
-        with torch._inductor.config.patch(cpp_wrapper=True):  # as the recipes run the compiled step
-            rates = {s: runner_rate(s, args.runner_runs, args.runner_steps, args.repeats) for s in SOLVERS}
-        result["nac_cartpole_runner"] = {
-            "runs": args.runner_runs,
-            "run_steps_per_s": {s: v[0] for s, v in rates.items()},
-            "warm_up_s": {s: v[1] for s, v in rates.items()},
-        }
-        for s, (rate, warm) in rates.items():
+        rates = {s: runner_rate(s, args.runner_runs, args.runner_steps, args.repeats) for s in SOLVERS}
+        result["nac_cartpole_runner"] = {"runs": args.runner_runs, "fuse": FUSE, **rates}
+        for s, r in rates.items():
             print(
-                f"NAC cart-pole, BatchedRunner N = {args.runner_runs} compiled, {s}: {rate:.0f} run-steps/s "
-                f"(warm-up {warm:.0f} s)"
+                f"NAC cart-pole, BatchedRunner N = {args.runner_runs} compiled, fuse {FUSE}, {s}: "
+                f"{r['run_steps_per_s'] / 1e6:.2f}M run-steps/s ({r['cpu_run_steps_per_s'] / 1e6:.2f}M from CPU time), "
+                f"first call {r['first_call_s']:.0f} s"
             )
     write_json(args.out, result)
     print(f"wrote {args.out}")
