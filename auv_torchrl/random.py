@@ -7,17 +7,41 @@ element consumes its block only when it draws, so its stream never depends on wh
 elements do (partial resets included). Generators are touched only when a block runs out, so
 the step path has no Python loop over the batch. While every element has drawn the same number of
 uniforms (unmasked draws only, the batched runner's case) their blocks are read at one known column:
-a slice, no gather and no host sync.
+a slice, no gather and no host sync. Under ``torch.compile`` an unmasked draw is one opaque op of the graph
+(``auv_torchrl::stream_uniforms``), so a compiled step that draws from the streams has no graph break and no
+guard on their position, and draws what the eager step draws.
 """
 
 from __future__ import annotations
 
 import math
+import weakref
 
 import torch
 
 _RUN_STRIDE = 1_000_003
 _ROWS = 64  # elements per tile of the fast path's transposing copy
+
+
+_REGISTRY: weakref.WeakValueDictionary[int, BatchedStreams] = weakref.WeakValueDictionary()
+"""The streams a compiled graph draws from (``_stream_uniforms``), by ``id``: each registers itself when made or
+unpickled (a copy draws from its own streams), and lives as long as its owner keeps it."""
+
+
+@torch.library.custom_op("auv_torchrl::stream_uniforms", mutates_args=("order",))
+def _stream_uniforms(order: torch.Tensor, streams: int, k: int) -> torch.Tensor:
+    """``uniform(k)`` of the streams registered as ``streams``, ``[n, k]`` row-major, as one op of a compiled graph
+    (run on the host when the graph reaches it). ``order`` (the streams' ``_draw_order``) is counted up: the op
+    writes it, so the compiler keeps the draws in program order and never merges or drops one."""
+    order.add_(1)
+    s = _REGISTRY[streams]
+    return s.uniform(k).reshape(s.n, k).contiguous()  # (row-major, as the fake)
+
+
+@_stream_uniforms.register_fake
+def _(order: torch.Tensor, streams: int, k: int) -> torch.Tensor:
+    s = _REGISTRY[streams]
+    return torch.empty((s.n, k), dtype=s.dtype, device=s.device)
 
 
 def run_seed(seed: int, run: int) -> int:
@@ -51,6 +75,18 @@ class BatchedStreams:
         self.device = torch.device(device)
         self.dtype = dtype
         self.seed(seed, first=first)
+        self._register()
+
+    def _register(self) -> None:
+        # the compiled draw's handle (``_stream_uniforms``) and the counter it writes to keep the draws in order
+        self._draw_order = torch.zeros((), dtype=torch.int64)
+        self._key = id(self)
+        _REGISTRY[self._key] = self
+
+    def __setstate__(self, state: dict) -> None:
+        # a copy (pickle, deepcopy) draws from its own streams in a compiled graph too
+        self.__dict__.update(state)
+        self._register()
 
     def seed(self, seed: int, *, first: int = 0) -> None:
         self._gens = []
@@ -89,11 +125,15 @@ class BatchedStreams:
         indexing ops (no per-element work), and the refill check is one host sync. Unmasked draws while
         every element is at the same position (from the seed on, until a masked draw) read one slice with no
         host sync, into event-major memory (the draws of one event index contiguous over the batch, what a
-        batched step reads); the numbers are the same either way.
+        batched step reads); the numbers are the same either way. Under ``torch.compile`` an unmasked draw is the
+        opaque op ``auv_torchrl::stream_uniforms`` (the generators and positions live on the host): the same numbers
+        and stream advance, in program order, with no graph break and no recompile as the streams advance.
         """
         k = math.prod(event_shape)
         if k > self.block:
             raise ValueError(f"uniform: event of {k} draws exceeds the block size {self.block}")
+        if mask is None and torch.compiler.is_compiling():
+            return _stream_uniforms(self._draw_order, self._key, k).reshape(*self.batch_shape, *event_shape)
         if mask is None and self._common is not None:  # the fast path: one slice at the common column
             if self._common > self.block - k:
                 self._refill_all(self._common)

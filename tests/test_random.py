@@ -137,3 +137,45 @@ def test_aligned_draws_of_a_batch_wider_than_one_copy_tile_equal_each_elements_g
     assert s.uniform(2, 3)[..., 0, 0].is_contiguous()
     for i in (0, _ROWS - 1, _ROWS, 2 * _ROWS + 1, n - 1):
         assert torch.equal(draws[i], _generator_draws(3, i, 17).float())
+
+
+def _noisy_step(streams, x):
+    # a step that draws twice (normal noise, then a uniform gate) and mixes the draws into the state
+    z = streams.normal(2)
+    u = streams.uniform(1)
+    return torch.where(u < 0.5, x + z, x - z)
+
+
+def test_a_fullgraph_compiled_draw_equals_eager_across_a_refill_without_recompiling():
+    import torch._dynamo.config as dynamo_config
+
+    # 3 draws per step from blocks of 16: a refill every 5 steps, each refill inside the compiled graph's op
+    steps, eager, compiled = 12, BatchedStreams((4,), seed=9, block=16), BatchedStreams((4,), seed=9, block=16)
+    x_e = x_c = torch.zeros(4, 2)
+    torch._dynamo.reset()
+    step = torch.compile(_noisy_step, fullgraph=True)
+    outs_e, outs_c = [], []
+    with dynamo_config.patch(error_on_recompile=True):
+        for _ in range(steps):
+            x_e, x_c = _noisy_step(eager, x_e), step(compiled, x_c)
+            outs_e.append(x_e)
+            outs_c.append(x_c)
+    # the same draws in program order (a reordered or merged draw would differ by O(1), not by rounding)
+    torch.testing.assert_close(torch.stack(outs_c), torch.stack(outs_e), rtol=1e-6, atol=1e-6)
+    assert torch.equal(compiled._pos, eager._pos) and torch.equal(compiled._buf, eager._buf)
+    # both still draw the generators' numbers afterwards, in step
+    assert torch.equal(compiled.uniform(3), eager.uniform(3))
+
+
+def test_a_copy_of_the_streams_draws_from_its_own_state_in_a_compiled_graph():
+    import copy
+    import pickle
+
+    s = BatchedStreams((3,), seed=2, block=8)
+    s.uniform(2)
+    before = s.state_dict()
+    for twin in (copy.deepcopy(s), pickle.loads(pickle.dumps(s))):
+        torch._dynamo.reset()
+        torch.compile(lambda t: t.uniform(3) + 0, fullgraph=True)(twin)
+        assert torch.equal(s._pos, before["pos"]) and torch.equal(s._buf, before["buf"])  # the original untouched
+        assert twin._pos.tolist() == [5] * 3

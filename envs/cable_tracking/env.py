@@ -89,7 +89,6 @@ are frozen: the learners do not differentiate through the world.
 from __future__ import annotations
 
 import math
-import weakref
 from dataclasses import dataclass
 
 import torch
@@ -141,30 +140,6 @@ STATE_KEYS_CABLE = (
 """Every entry of the simulator's state (``CableTrackingEnv.state_keys``; see the module docstring)."""
 START_UNIFORMS = 3
 """Uniforms per start state: arc length, heading error, image position."""
-
-
-_STREAMS: weakref.WeakValueDictionary[int, BatchedStreams] = weakref.WeakValueDictionary()
-"""The streams a compiled step draws from (``_stream_uniforms``), by ``id``; an env's streams live as long as it."""
-
-
-def _register_streams(streams: BatchedStreams) -> int:
-    _STREAMS[id(streams)] = streams
-    return id(streams)
-
-
-@torch.library.custom_op("auv_torchrl::stream_uniforms", mutates_args=("order",))
-def _stream_uniforms(order: torch.Tensor, streams: int, k: int) -> torch.Tensor:
-    """``BatchedStreams.uniform(k)`` of the streams registered as ``streams``, ``[n, k]`` float64, as one op of a
-    compiled graph (run on the host when the graph reaches it). ``order`` is counted up: the op writes it, so the
-    compiler keeps the draws in program order and never merges or drops one."""
-    order.add_(1)
-    s = _STREAMS[streams]
-    return s.uniform(k).reshape(s.n, k).to(torch.float64).contiguous()  # (row-major, as the fake)
-
-
-@_stream_uniforms.register_fake
-def _(order: torch.Tensor, streams: int, k: int) -> torch.Tensor:
-    return order.new_empty((_STREAMS[streams].n, k), dtype=torch.float64)
 
 
 @dataclass(frozen=True)
@@ -372,16 +347,8 @@ class CableTrackingEnv(EnvBase):
         self.register_buffer("altitude_m", torch.empty(self.batch_size, dtype=dtype, device=self.device))
         self.set_altitude(altitude_m)
         self._streams = BatchedStreams(self.batch_size, 0, block=1024, device=self.device, dtype=torch.float64)
-        # a counter the compiled draw writes (``_gap_uniforms``): it keeps the draws of successive steps in order
-        self.register_buffer("_draw_order", torch.zeros((), dtype=torch.int64), persistent=False)
-        self._streams_key = _register_streams(self._streams)
         self._make_specs()
         self._set_seed(seed)
-
-    def __setstate__(self, state):
-        # a copy (pickle, deepcopy) draws from its own streams in a compiled step too (``_gap_uniforms``)
-        super().__setstate__(state)
-        self._streams_key = _register_streams(self._streams)
 
     # ---------------------------------------------------------------- configuration
     def set_altitude(self, altitude_m, tensordict: TensorDictBase | None = None) -> TensorDictBase | None:
@@ -484,19 +451,11 @@ class CableTrackingEnv(EnvBase):
         v = self.camera.project(self._segments, pose[..., :2], pose[..., 5], altitude, self.layout.thickness_m)
         return torch.stack([v.theta, v.x_g, v.visible.to(pose.dtype)], -1)
 
-    def _gap_uniforms(self) -> torch.Tensor:
-        """This step's 3 uniforms per element for the reality gap's noise and drops, ``[*batch_size, 3]`` float64,
-        from the per-element streams. Under ``torch.compile`` the draw is the opaque op ``_stream_uniforms`` (the
-        streams' generators and positions live on the host), so the compiled step has no graph break and no
-        guard on the streams' position: the same draws, in the same order, as the eager step."""
-        if not torch.compiler.is_compiling():
-            return self._streams.uniform(3)
-        return _stream_uniforms(self._draw_order, self._streams_key, 3).reshape(*self.batch_size, 3)
-
     def _perturb(self, meas: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         """Noise and dropped frames of the reality gap on true measurements ``[*batch_size, 3]``."""
         gap = self.reality_gap
-        u = self._gap_uniforms().to(meas.device)
+        # (under torch.compile an opaque op of the graph: the eager draws, no graph break, no recompile)
+        u = self._streams.uniform(3).to(meas.device)
         z = torch.special.ndtri(u[..., :2].double()).to(meas.dtype)
         theta = wrap_half_pi(meas[..., 0] + math.radians(gap.theta_noise_deg) * z[..., 0])
         x_g = (meas[..., 1] + gap.x_g_noise * z[..., 1]).clamp(-X_G_MAX, X_G_MAX)
@@ -644,7 +603,7 @@ class CableTrackingEnv(EnvBase):
         validates first); no Python branch on the data: one ``torch.compile`` graph (with
         ``observation="vision"``: eager, the env's batch only; module docstring). With a reality gap
         ``*S`` must be the env's ``batch_size`` (per-vehicle models) and the measurement noise is drawn
-        from the per-element streams (Python-side generators, outside any compiled graph).
+        from the per-element streams (host-side generators; in a compiled graph ``BatchedStreams``' opaque draw op).
         """
         obs = td.get("measurement")
         dtype = obs.dtype
