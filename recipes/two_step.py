@@ -110,7 +110,7 @@ class Args:
     """episodes per reference level (proportional controller, no action)"""
     compile: bool = True
     """torch.compile the batched step, with inductor's C++ wrapper: step 1's and, with the geometric sensor, step 2's
-    long runs (off in --quick; the altitude sweep stays eager: its time is the mission's turns, not the steps)"""
+    long runs, and the mission's turns between long runs (off in --quick; the altitude sweep's steps stay eager)"""
     checkpoint_every: int = 20_000
     """batched steps between step-1 checkpoints"""
     step2_checkpoint_every: int = 1_000
@@ -662,6 +662,7 @@ def altitude_sweep(args: Args, nac_state: dict) -> dict:
             seed=args.seed + 11,
             metrics=DOF_METRICS | {"steps": STEPS},
             action_keys=ACTION_KEYS,
+            compile_turns=args.compile,  # (the runner stays eager: a compile per altitude's env would cost more)
         )
         m = {k: v.numpy() for k, v in runner.metrics.items()}
         m["total"] = m["sway"] + m["yaw"]

@@ -44,6 +44,7 @@ def long_runs(
     record: dict | None = None,
     block: int = 256,
     compile: bool = False,
+    compile_turns: bool | None = None,
     checkpoint: str | os.PathLike | None = None,
     checkpoint_every: int = 50_000,
     resume: bool = False,
@@ -58,7 +59,9 @@ def long_runs(
     next starts. ``record`` ``{name: (key, column)}`` keeps that observation column after every learning
     step, with ``"run"`` the run index it belongs to; returned ``[tests, steps]`` each (eager or compiled).
     ``compile=True`` compiles the runner's step (one graph; the reality gap's noise draws are an opaque op in
-    it, the turns and the altitude changes run eagerly between steps): the eager numbers within rounding. ``turns``, a
+    it; the turns and the altitude changes run between steps, the turns' vehicle steps compiled too,
+    ``CableEndTurn(compile=True)``): the eager numbers within rounding. ``compile_turns`` (default ``compile``)
+    compiles the turns alone (e.g. an eager runner whose time is in the turns). ``turns``, a
     list, gets one entry per turn phase: ``{"step": the runner's step, "tests": [k], "steps": [k] control
     steps each turn took, "start": [k, 6] and "end": [k, 6] poses}``.
 
@@ -69,6 +72,7 @@ def long_runs(
     """
     tests = env.batch_size[0]
     record = record or {}
+    compile_turns = compile if compile_turns is None else bool(compile_turns)
     recorder = _Recorder(env, record)
     runner = BatchedRunner(
         recorder,
@@ -108,7 +112,7 @@ def long_runs(
         if bool(flipped.any()):
             index = flipped.nonzero().squeeze(-1)
             before = r.state["pose"][index]
-            turned, took = env.turn_at_run_end(_as_td(r), flipped)
+            turned, took = env.turn_at_run_end(_as_td(r), flipped, compile=compile_turns)
             r.state = {key: turned.get(key) for key in r.state}
             log.append(
                 {"step": r.step_count, "tests": index, "steps": took, "start": before, "end": r.state["pose"][index]}

@@ -702,15 +702,18 @@ class CableTrackingEnv(EnvBase):
                 start, _ = self.turn_at_run_end(start, turn)
         return start.update(not_done(self.batch_size, self.device))
 
-    def turn_at_run_end(self, state: TensorDictBase, mask: torch.Tensor) -> tuple[TensorDictBase, torch.Tensor]:
+    def turn_at_run_end(
+        self, state: TensorDictBase, mask: torch.Tensor, *, compile: bool = False
+    ) -> tuple[TensorDictBase, torch.Tensor]:
         """``state`` (the env's batch) with the elements of ``mask`` ``[*batch_size]``, vehicles at the end of a
         completed run (``start_states``' continuation), turned 180 deg by the mission's turn task
         (``auv_torchrl.behaviours.CableEndTurn``, 6.4.5) and starting their next run where the turn ends;
-        and the control steps each turn took ``[k]`` (the masked elements in flat order; -1: unfinished)."""
-        if self._turn is None:
+        and the control steps each turn took ``[k]`` (the masked elements in flat order; -1: unfinished).
+        ``compile``: the turn's vehicle steps through a compiled ``AUV.step`` (``CableEndTurn(compile=)``)."""
+        if self._turn is None or self._turn.compile != compile:
             from auv_torchrl.behaviours import CableEndTurn  # the behaviours import this package
 
-            self._turn = CableEndTurn(self)
+            self._turn = CableEndTurn(self, compile=compile)
         index = mask.reshape(-1).nonzero().squeeze(-1)
         flat = state.reshape(-1).clone()
         turned, steps, _ = self._turn(flat[index], index)
