@@ -137,6 +137,8 @@ class CableEndTurn:
     def __init__(self, env, turn: Turn180 | None = None, max_steps: int = 600, compile: bool = False):
         if int(max_steps) != max_steps or max_steps < 1:
             raise ValueError(f"max_steps: expected a positive integer, got {max_steps}")
+        if compile and turn is not None and type(turn) is not Turn180:
+            raise TypeError(f"turn: compile=True steps Turn180's law, got a {type(turn).__name__}")
         self.env, self.max_steps, self.compile = env, int(max_steps), bool(compile)
         self.mission = long_run_mission(
             lambda s: env.at_run_end(s.pose, 1.0), lambda s: env.at_run_end(s.pose, -1.0), turn=turn
@@ -145,7 +147,9 @@ class CableEndTurn:
         self.navigator = Navigator(no_cable, env.dt_s)
         self._compiled = _CompiledTurn(env, self.mission, self.navigator.seabed_depth_m) if self.compile else None
 
-    def __call__(self, state: TensorDictBase, index: torch.Tensor) -> tuple[TensorDict, torch.Tensor, MissionLog]:
+    def __call__(
+        self, state: TensorDictBase, index: torch.Tensor
+    ) -> tuple[TensorDict, torch.Tensor, MissionLog | None]:
         env = self.env
         k = index.numel()
         if state.batch_size != (k,):

@@ -84,3 +84,15 @@ def test_the_turn_reads_no_cable_a_camera_navigator_gives_the_same_turn():
     assert torch.equal(a_steps, b_steps)  # ... and nothing of the turn depends on it
     for key in env.state_keys:
         assert torch.equal(a[key], b[key]), key
+
+
+def test_the_compiled_turn_refuses_a_turn_behaviour_whose_law_it_does_not_step():
+    from auv_torchrl.behaviours import Turn180
+
+    class Slow(Turn180):
+        def response(self, stimuli):
+            return super().response(stimuli)
+
+    with pytest.raises(TypeError, match="turn"):
+        CableEndTurn(make_env(), turn=Slow(), compile=True)
+    CableEndTurn(make_env(), turn=Turn180(tolerance_deg=3.0), compile=True)  # Turn180's own parameters are stepped
