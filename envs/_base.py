@@ -65,22 +65,7 @@ def unchecked_tensordict(entries: dict[str, torch.Tensor], batch_size, device=No
     """A TensorDict of ``entries`` built without TensorDict's per-entry shape and device checks: for
     the step path's own outputs, whose shapes and device hold by construction (``TensorDict._new_unsafe``,
     as TorchRL's own ``GymLikeEnv`` builds its step outputs)."""
-    return TensorDict._new_unsafe(entries, batch_size=torch.Size(batch_size), device=device)
-
-
-def _step_mdp_entries(tensordict: TensorDictBase) -> dict | None:
-    """The root entries TorchRL's ``step_mdp`` keeps for these envs (all but ``"next"``, the reward, the done
-    flags and ``"_reset"``), or ``None`` unless they are all plain tensors of a ``TensorDict`` (then
-    TorchRL's own ``step_mdp`` runs). The next state, observation and flags are the caller's to add."""
-    if type(tensordict) is not TensorDict:
-        return None
-    entries = {}
-    for key, value in tensordict.items():
-        if key not in _NOT_CARRIED:
-            if type(value) is not torch.Tensor:
-                return None
-            entries[key] = value
-    return entries
+    return TensorDict._new_unsafe(entries, batch_size=torch.Size(batch_size), device=device, nested=False)
 
 
 def truncation(step_count: torch.Tensor, max_steps: int | None) -> torch.Tensor:
@@ -163,7 +148,7 @@ class StartPool:
     def commit(self, ptr: torch.Tensor, exhausted: bool) -> None:
         """Adopt the pointers ``ptr`` a compiled step advanced (by one on the restarted elements); refill
         when an element has ``exhausted`` its draws, so that every row keeps one for the next step."""
-        self.ptr.copy_(ptr)
+        self.ptr = ptr
         if exhausted:
             self.refill()
 
@@ -206,18 +191,25 @@ def _fold_stack_unbind(graph_module: torch.fx.GraphModule) -> None:
 def compile_tensor_fn(fn, args, what: str = "compile_tensor_fn"):
     """``fn`` (plain tensors in, a tuple of tensors out, no Python branch on the data) compiled for the dtypes,
     shapes and strides of ``args``: traced to one aten graph (``make_fx``), the stacks the graph unbinds again
-    folded away (``_fold_stack_unbind``), and compiled by inductor with its C++ wrapper. The result is called
-    without dynamo's per-call frame and guards (what a step at N = 1024 cannot afford): the caller keeps the
-    inputs' dtypes, shapes and layouts (the compiled code checks them and raises otherwise). Falls back, with
-    a warning starting with ``what``, to ``torch.compile`` (same graph, same numbers, a slower call) if this
-    torch cannot do it (``torch._inductor.compile`` and ``make_fx(_allow_non_fake_inputs=True)`` are private)."""
+    folded away (``_fold_stack_unbind``), traced again through inductor's decompositions and compiled by
+    inductor's graph compiler (``compile_fx_inner``) with its C++ wrapper. The result is called without
+    dynamo's per-call frame and guards or AOTAutograd's runtime wrappers (what a step at N = 1024 cannot
+    afford; the graph has no autograd and no mutation for them to handle): the caller keeps the inputs' dtypes,
+    shapes and layouts (the compiled code checks the shapes and strides and raises otherwise). Falls back,
+    with a warning starting with ``what``, to ``torch.compile`` (same graph, same numbers, a slower call) if
+    this torch cannot do it (``compile_fx_inner`` and ``make_fx(_allow_non_fake_inputs=True)`` are private)."""
     try:
-        from torch._inductor import compile as inductor_compile
+        from torch._inductor import config as inductor_config
+        from torch._inductor.compile_fx import compile_fx_inner
+        from torch._inductor.decomposition import select_decomp_table
         from torch.fx.experimental.proxy_tensor import make_fx
 
         graph = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
         _fold_stack_unbind(graph)
-        return inductor_compile(graph, list(args), options={"cpp_wrapper": True})
+        graph = make_fx(graph, decomposition_table=select_decomp_table(), tracing_mode="fake")(*args)
+        with inductor_config.patch(cpp_wrapper=True):
+            compiled = compile_fx_inner(graph, list(args), cpp_wrapper=True, is_inference=True)
+        return lambda *a: compiled(list(a))
     except Exception as error:  # pragma: no cover - depends on the torch version
         warnings.warn(f"{what}: direct inductor compile failed ({error!r}); using torch.compile", stacklevel=3)
         compiled = torch.compile(fn, dynamic=False, fullgraph=True)
@@ -274,6 +266,9 @@ class EpisodicEnv(EnvBase):
         self.register_buffer("start_low", start_low.to(self.device, dtype))
         self.register_buffer("start_high", start_high.to(self.device, dtype))
         self.state_dim = self.start_low.numel()
+        # the shapes of "state" and of the [*B, 1] entries (step count, flags, a continuous action), checked per step
+        self._state_shape = torch.Size((*self.batch_size, self.state_dim))
+        self._column_shape = torch.Size((*self.batch_size, 1))
         self.start_uniforms = self.state_dim  # one uniform per state component
         # the streams' CPU generators are the same on every device; start_states moves their draws
         block = _STREAM_BLOCK_COMPILED if compile_step else _STREAM_BLOCK
@@ -432,7 +427,7 @@ class EpisodicEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state, count, action = self._checked_inputs(tensordict)
         if self.compile_step:
-            return self._compiled_step(state, count, action)[0]
+            return self._next_tensordict(self._compiled_step(state, count, action)[0])
         # one finiteness check (one host sync) for the state and, if continuous, the action
         check_finite(state=state, **({"action": action} if action.dtype.is_floating_point else {}))
         return self.transition(tensordict)
@@ -499,51 +494,67 @@ class EpisodicEnv(EnvBase):
         step = lambda state, count, action, u, ptr: self._fused_step(state, count, action, u, ptr)
         return compile_tensor_fn(step, args, "compile_step")
 
-    def _compiled_step(self, state, count, action):
-        """``(next TensorDict, root entries after the restart, advanced pointers, any done, exhausted)`` of one
-        compiled step, after the finiteness check (its error names the key, as in eager mode)."""
+    def _compiled_step(self, state, count, action) -> tuple[tuple, bool, bool]:
+        """``(outputs of _fused_step, any done, some element exhausted its draws)`` of one compiled step, after
+        the finiteness check (its error names the key, as in eager mode)."""
         if state.stride() != self._state_strides:
             state = _columns_outer(state)
-        count, action = count.contiguous(), action.contiguous()
-        key = (state.dtype, count.dtype, action.dtype, state.device)
-        fn = self._compiled.get(key)
+        fn = self._compiled.get((state.dtype, count.dtype, action.dtype, state.device))
         if fn is None:
-            fn = self._compiled[key] = self._build_compiled((state, count, action, self._pool.u, self._pool.ptr))
-        outs = list(fn(state, count, action, self._pool.u, self._pool.ptr))
-        bad, any_done, exhausted = outs[-1].tolist()  # the step's one host sync
+            args = (state, count.contiguous(), action.contiguous(), self._pool.u, self._pool.ptr)
+            fn = self._compiled[(state.dtype, count.dtype, action.dtype, state.device)] = self._build_compiled(args)
+        outs = list(fn(state, count.contiguous(), action.contiguous(), self._pool.u, self._pool.ptr))
+        bad, any_done, exhausted = outs[14].tolist()  # the step's one host sync
         if bad:
             check_finite(state=state, **({"action": action} if action.dtype.is_floating_point else {}))
         for i in (4, 5, 6, 10, 11, 12):  # the done flags (int8 0/1, see _fused_step)
             outs[i] = outs[i].view(torch.bool)
-        next_td = unchecked_tensordict(dict(zip(_STEP_KEYS, outs[:7])), self.batch_size, self.device)
-        return next_td, dict(zip(_RESTART_KEYS + _FLAG_KEYS, outs[7:13])), outs[13], any_done, exhausted
+        return outs, any_done, exhausted
+
+    def _next_tensordict(self, outs) -> TensorDict:
+        """The ``"next"`` TensorDict of a compiled step's outputs (``transition``'s entries)."""
+        return unchecked_tensordict(dict(zip(_STEP_KEYS, outs[:7])), self.batch_size, self.device)
 
     def step_and_maybe_reset(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         """TorchRL's ``step_and_maybe_reset`` (``step``, ``step_mdp``, auto-reset: ``rollout``'s inner loop);
-        with ``compile_step``, one compiled graph gives the step and the restarts (tested against TorchRL's
-        path). Inputs TorchRL handles specially (another device, a ``"next"`` or ``"_step"`` entry, a
-        TorchRL ``compile``) take TorchRL's own path."""
+        with ``compile_step``, one compiled graph gives the step and the restarts and the two TensorDicts are
+        built from its outputs directly (tested against TorchRL's path). Inputs TorchRL handles specially
+        (another device, a ``"next"`` or ``"_step"`` entry, nested or non-tensor entries, a TensorDict
+        subclass, a TorchRL ``compile``, post-``step_mdp`` hooks) take TorchRL's own path (its ``step``
+        still runs the compiled ``_step``)."""
+        entries = tensordict._tensordict if type(tensordict) is TensorDict else None
         if (
-            not self.compile_step
+            entries is None
+            or not self.compile_step
+            or "next" in entries
+            or "_step" in entries
             or tensordict.device != self.device
-            or "next" in tensordict.keys()
-            or "_step" in tensordict.keys()
             or self.__dict__.get("_compiled_step_and_maybe_reset") is not None
             or self._post_step_mdp_hooks is not None
         ):
             return super().step_and_maybe_reset(tensordict)
+        # the root entries step_mdp carries over (all but "next", the reward, the flags, "_reset")
+        root = {key: value for key, value in entries.items() if key not in _NOT_CARRIED}
+        if any(type(value) is not torch.Tensor for value in root.values()):
+            return super().step_and_maybe_reset(tensordict)  # nested or non-tensor entries: TorchRL's step_mdp
         self._assert_tensordict_shape(tensordict)
-        next_td, restart, ptr, any_done, exhausted = self._compiled_step(*self._checked_inputs(tensordict))
-        tensordict.set("next", self._step_proc_data(next_td))
-        root = _step_mdp_entries(tensordict)
-        if root is None:  # nested or non-tensor entries: TorchRL's step_mdp
-            root = self._step_mdp(tensordict)
-            if any_done:
-                for key, value in restart.items():
-                    root.set(key, value)
-        else:  # the root TorchRL's step_mdp builds (the plain root entries, the next state and flags)
-            root.update(restart if any_done else {key: next_td.get(key) for key in restart})
-            root = unchecked_tensordict(root, tensordict.batch_size, tensordict.device)
+        state, count, action = root.get("state"), root.get("step_count"), root.get("action")
+        if (
+            state is None
+            or count is None
+            or action is None
+            or state.shape != self._state_shape
+            or count.shape != self._column_shape
+        ):
+            state, count, action = self._checked_inputs(tensordict)  # raises the error naming the key
+        else:
+            self.check_action(action, finite=False)
+        outs, any_done, exhausted = self._compiled_step(state, count, action)
+        next_td = self._step_proc_data(self._next_tensordict(outs))
+        tensordict._set_str("next", next_td, inplace=False, validated=True)
+        # the root TorchRL's step_mdp + auto-reset builds: the restarted entries of the done elements, the next
+        # ones of the others (all the next ones, with all-false flags, when none is done)
+        root.update(zip(_RESTART_KEYS + _FLAG_KEYS, outs[7:13] if any_done else outs[:3] + outs[4:7]))
         if any_done:
-            self._pool.commit(ptr, exhausted)
-        return tensordict, root
+            self._pool.commit(outs[13], exhausted)
+        return tensordict, unchecked_tensordict(root, tensordict.batch_size, tensordict.device)

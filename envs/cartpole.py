@@ -119,7 +119,7 @@ class CartPoleEnv(EpisodicEnv):
         self.action_spec = Bounded(-self.action_max, self.action_max, (*b, 1), dtype=dtype, device=self.device)
 
     def check_action(self, action: torch.Tensor, finite: bool = True) -> None:
-        check_continuous("action", action, (*self.batch_size, 1), finite)
+        check_continuous("action", action, self._column_shape, finite)
 
     def dynamics(self, state: torch.Tensor, action: torch.Tensor):
         """Eq. 6.4 for states ``[..., 4]`` and actions ``[..., 1]`` (clipped to the bounds first).
