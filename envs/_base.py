@@ -103,6 +103,7 @@ class StartPool:
     compiled graph needs that; the streams' draws are index lists of a data-dependent size). ``u`` is a
     ``[n, depth, k]`` view of a ``[depth, k, n]`` buffer: each slot's uniforms lie contiguous along the
     batch, so that a compiled step reads them with vector loads.
+    ``ptr`` is int32 (the compiled step compares it with the slots in the float lanes' width).
     ``refill`` moves each row's unused draws to its front and tops it up from the streams (``uniform_at``);
     it runs whenever an element has used them all, so every row always holds an unused draw (the one a
     compiled step reads). Reseeding the streams needs ``clear``.
@@ -111,7 +112,7 @@ class StartPool:
     def __init__(self, streams: BatchedStreams, k: int, depth: int, device, dtype: torch.dtype = torch.float64):
         self.streams, self.k, self.depth, self.device = streams, int(k), int(depth), torch.device(device)
         self.u = torch.zeros(self.depth, self.k, streams.n, dtype=dtype, device=self.device).permute(2, 0, 1)
-        self.ptr = torch.full((streams.n,), self.depth, dtype=torch.int64, device=self.device)
+        self.ptr = torch.full((streams.n,), self.depth, dtype=torch.int32, device=self.device)
         self.refill()
 
     def clear(self) -> None:
@@ -146,8 +147,9 @@ class StartPool:
         return out
 
     def commit(self, ptr: torch.Tensor, exhausted: bool) -> None:
-        """Adopt the pointers ``ptr`` a compiled step advanced (by one on the restarted elements); refill
-        when an element has ``exhausted`` its draws, so that every row keeps one for the next step."""
+        """Adopt the pointers ``ptr`` a compiled step advanced (by one on the restarted elements; its output
+        tensor, kept as it is: the next step reads it); refill when an element has ``exhausted`` its draws,
+        so that every row keeps one for the next step."""
         self.ptr = ptr
         if exhausted:
             self.refill()
@@ -533,10 +535,12 @@ class EpisodicEnv(EnvBase):
             or self._post_step_mdp_hooks is not None
         ):
             return super().step_and_maybe_reset(tensordict)
-        # the root entries step_mdp carries over (all but "next", the reward, the flags, "_reset")
-        root = {key: value for key, value in entries.items() if key not in _NOT_CARRIED}
-        if any(type(value) is not torch.Tensor for value in root.values()):
-            return super().step_and_maybe_reset(tensordict)  # nested or non-tensor entries: TorchRL's step_mdp
+        root = {}  # the root entries step_mdp carries over (all but "next", the reward, the flags, "_reset")
+        for key, value in entries.items():
+            if key not in _NOT_CARRIED:
+                if type(value) is not torch.Tensor:  # nested or non-tensor entries: TorchRL's step_mdp
+                    return super().step_and_maybe_reset(tensordict)
+                root[key] = value
         self._assert_tensordict_shape(tensordict)
         state, count, action = root.get("state"), root.get("step_count"), root.get("action")
         if (
@@ -550,7 +554,9 @@ class EpisodicEnv(EnvBase):
         else:
             self.check_action(action, finite=False)
         outs, any_done, exhausted = self._compiled_step(state, count, action)
-        next_td = self._step_proc_data(self._next_tensordict(outs))
+        next_td = self._next_tensordict(outs)
+        if self.run_type_checks:
+            next_td = super()._step_proc_data(next_td)
         tensordict._set_str("next", next_td, inplace=False, validated=True)
         # the root TorchRL's step_mdp + auto-reset builds: the restarted entries of the done elements, the next
         # ones of the others (all the next ones, with all-false flags, when none is done)
