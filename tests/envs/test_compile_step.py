@@ -241,3 +241,29 @@ def test_compile_tensor_fn_folds_restacked_columns():
     for got in (graph(x, y), compile_tensor_fn(fn, (x, y), "compile_step")(x, y)):
         for g, w in zip(got, want):
             torch.testing.assert_close(g, w, rtol=1e-15, atol=0)
+
+
+def test_collector_gives_the_eager_batches():
+    """TorchRL's ``Collector`` (its shuttle TensorDict stepped by ``step_and_maybe_reset``, batches written from
+    it) over the compiled env gives the eager env's batches: same flags and step counts, states within rounding,
+    same keys, across restarts and batch boundaries."""
+    from tensordict.nn import TensorDictModule
+    from torchrl.collectors import Collector
+
+    torch.manual_seed(0)
+    linear = torch.nn.Linear(4, 1)
+    batches = []
+    for compile_step in (False, True):
+        env = CartPoleEnv(batch_size=(N,), seed=3, max_steps=6, compile_step=compile_step)
+        policy = TensorDictModule(linear, in_keys=["observation"], out_keys=["action"])
+        collector = Collector(env, policy, frames_per_batch=N * 20, total_frames=N * 60)
+        batches.append(torch.cat([batch.clone() for batch in collector], 1))
+        collector.shutdown()
+    a, b = batches
+    assert int(a["next", "done"].sum()) > N  # several restarts per element
+    assert set(a.keys(True)) == set(b.keys(True))
+    exact = (("next", "done"), ("next", "truncated"), ("next", "step_count"), "step_count", ("collector", "traj_ids"))
+    for key in exact:
+        assert torch.equal(a[key], b[key]), key
+    for key in ("state", ("next", "state"), ("next", "reward"), "action"):
+        torch.testing.assert_close(a[key], b[key], rtol=1e-6, atol=1e-7)
