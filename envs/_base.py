@@ -193,13 +193,14 @@ def _fold_stack_unbind(graph_module: torch.fx.GraphModule) -> None:
 def compile_tensor_fn(fn, args, what: str = "compile_tensor_fn"):
     """``fn`` (plain tensors in, a tuple of tensors out, no Python branch on the data) compiled for the dtypes,
     shapes and strides of ``args``: traced to one aten graph (``make_fx``), the stacks the graph unbinds again
-    folded away (``_fold_stack_unbind``), traced again through inductor's decompositions and compiled by
-    inductor's graph compiler (``compile_fx_inner``) with its C++ wrapper. The result is called without
-    dynamo's per-call frame and guards or AOTAutograd's runtime wrappers (what a step at N = 1024 cannot
-    afford; the graph has no autograd and no mutation for them to handle): the caller keeps the inputs' dtypes,
-    shapes and layouts (the compiled code checks the shapes and strides and raises otherwise). Falls back,
-    with a warning starting with ``what``, to ``torch.compile`` (same graph, same numbers, a slower call) if
-    this torch cannot do it (``compile_fx_inner`` and ``make_fx(_allow_non_fake_inputs=True)`` are private)."""
+    folded away (``_fold_stack_unbind``), traced again functionalised (in-place ops become out-of-place ones)
+    through inductor's decompositions, as AOTAutograd would hand it over, and compiled by inductor's graph
+    compiler (``compile_fx_inner``) with its C++ wrapper. The result is called without dynamo's per-call frame
+    and guards or AOTAutograd's runtime wrappers (what a step at N = 1024 cannot afford; there is no autograd
+    for them to handle): the caller keeps the inputs' dtypes, shapes and layouts (the compiled code checks the
+    shapes and strides and raises otherwise). Falls back, with a warning starting with ``what``, to
+    ``torch.compile`` (same graph, same numbers, a slower call) if this torch cannot do it (``compile_fx_inner``
+    and ``make_fx(_allow_non_fake_inputs=True)`` are private)."""
     try:
         from torch._inductor import config as inductor_config
         from torch._inductor.compile_fx import compile_fx_inner
@@ -208,7 +209,12 @@ def compile_tensor_fn(fn, args, what: str = "compile_tensor_fn"):
 
         graph = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
         _fold_stack_unbind(graph)
-        graph = make_fx(graph, decomposition_table=select_decomp_table(), tracing_mode="fake")(*args)
+        graph = make_fx(
+            torch.func.functionalize(graph, remove="mutations"),
+            decomposition_table=select_decomp_table(),
+            tracing_mode="fake",
+            _allow_non_fake_inputs=True,
+        )(*args)
         with inductor_config.patch(cpp_wrapper=True):
             compiled = compile_fx_inner(graph, list(args), cpp_wrapper=True, is_inference=True)
         return lambda *a: compiled(list(a))

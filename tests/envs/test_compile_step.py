@@ -267,3 +267,25 @@ def test_collector_gives_the_eager_batches():
         assert torch.equal(a[key], b[key]), key
     for key in ("state", ("next", "state"), ("next", "reward"), "action"):
         torch.testing.assert_close(a[key], b[key], rtol=1e-6, atol=1e-7)
+
+
+def test_compile_tensor_fn_takes_in_place_ops_and_constants():
+    """A function with in-place ops on its intermediates and a captured constant tensor (as mountain car's
+    dynamics) compiles directly (no fallback warning: the module's filter makes it an error), gives the eager
+    values and leaves its inputs alone."""
+    from auv_torchrl.envs._base import compile_tensor_fn
+
+    table = torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64)
+
+    def fn(x, i):
+        v = (x + table.take(i)).sub_(torch.cos(3 * x), alpha=0.0025).clamp_(-0.07, 0.07)
+        p = x * 2
+        p.clamp_(-1.2, 0.5)
+        return v, p
+
+    x = torch.linspace(-2, 2, 11, dtype=torch.float64)
+    i = torch.arange(11) % 3
+    before = x.clone()
+    for got, want in zip(compile_tensor_fn(fn, (x, i), "compile_step")(x, i), fn(x, i)):
+        torch.testing.assert_close(got, want, rtol=1e-15, atol=0)
+    assert torch.equal(x, before)
