@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch._dynamo.config as dynamo_config
 from tensordict import TensorDict, TensorDictBase
 
 from ..auv.params import _EVENT_SHAPES
@@ -66,9 +67,11 @@ class _CompiledTurn:
 
     In a turn phase the net goes follow -> turn (the run's end, at the first step) -> follow (the turn's goal), and
     the turn task's two behaviours drive disjoint DoFs (Keep-Altitude heave, ``Turn180`` surge, sway and yaw), so
-    the coordinator's fusion is their union: set-point (0, 0, heave, 0, 0, yaw rate), both laws read from the
-    mission's behaviours. A vehicle is held from the step its turn reaches its goal (``hold_done``). Rows of
-    vehicles not turning are copies of the first turning one, done from the start, and dropped."""
+    the coordinator's fusion is their union: set-point (0, 0, heave, 0, 0, yaw rate), both laws the mission's
+    behaviours' own (``KeepAltitude.heave_rate``, ``Turn180.yaw_rate``). A vehicle is held from the step its turn
+    reaches its goal (``hold_done``). Rows of vehicles not turning are copies of the first turning one, done from the
+    start, and dropped. (The mission's own coordinator does not compile: each ``Response`` validates its levels with
+    a host sync.)"""
 
     def __init__(self, env, mission, seabed_depth_m: float):
         auv, batch, dt_s = env.auv, env.batch_size, env.dt_s
@@ -80,9 +83,9 @@ class _CompiledTurn:
             # Turn180's goal and law on the remaining angle, Keep-Altitude's on the navigator's altitude
             remaining = target_yaw - pose[:, 5]
             done = done | (remaining.abs() <= turn.tolerance)
-            yaw_rate = (turn.gain_per_s * remaining).clamp(-turn.yaw_rate_max_radps, turn.yaw_rate_max_radps)
+            yaw_rate = turn.yaw_rate(remaining)
             altitude = (seabed_depth_m - pose[:, 2]).clamp_min(1e-3)
-            heave = (keep.gain_per_s * (altitude - target_altitude)).clamp(-keep.rate_max_mps, keep.rate_max_mps)
+            heave = keep.heave_rate(altitude - target_altitude)
             zero = torch.zeros_like(heave)
             setpoint = torch.stack([zero, zero, heave, zero, zero, yaw_rate], -1).to(auv.dtype)
             vehicle = TensorDict({key: x.reshape(*batch, 6) for key, x in zip(STATE_KEYS, state)}, batch_size=batch)
@@ -107,11 +110,16 @@ class _CompiledTurn:
         target_yaw = pose[:, 5] + turn.direction * math.pi
         target_altitude = altitude[rows].to(pose.dtype)
         first = torch.where(done, 0, -1)
-        for step in range(max_steps):
-            done, *state = self._step(done, target_yaw, target_altitude, *state)
-            first = torch.where(done & (first < 0), step, first)  # (run_mission's count: -1 if never done)
-            if bool(done.all()):
-                break
+        # every env's turn is a compile of the same code object: past dynamo's recompile limit (8 envs, e.g. a
+        # sweep over altitudes) it would silently run eager
+        with dynamo_config.patch(
+            recompile_limit=1 << 20, accumulated_recompile_limit=1 << 20, fail_on_recompile_limit_hit=True
+        ):
+            for step in range(max_steps):
+                done, *state = self._step(done, target_yaw, target_altitude, *state)
+                first = torch.where(done & (first < 0), step, first)  # (run_mission's count: -1 if never done)
+                if bool(done.all()):
+                    break
         out = TensorDict({key: x[index] for key, x in zip(STATE_KEYS, state)}, batch_size=[k])
         return out, first[index]
 

@@ -52,9 +52,12 @@ class KeepAltitude(Behaviour):
             raise ValueError(f"altitude_m: must be finite and > 0, got {altitude_m}")
         self.altitude_m = a
 
+    def heave_rate(self, error_m: torch.Tensor) -> torch.Tensor:
+        """The law: heave [m/s] for the altitude error h - h_target ``[N]`` (also stepped by the compiled turn)."""
+        return (self.gain_per_s * error_m).clamp(-self.rate_max_mps, self.rate_max_mps)
+
     def response(self, stimuli: Stimuli) -> Response:
-        error = stimuli.altitude_m - self.altitude_m.to(stimuli.altitude_m)
-        heave = (self.gain_per_s * error).clamp(-self.rate_max_mps, self.rate_max_mps)
+        heave = self.heave_rate(stimuli.altitude_m - self.altitude_m.to(stimuli.altitude_m))
         return response(stimuli, self.priority, heave=(heave, 1.0))
 
     def goal_reached(self, stimuli: Stimuli) -> torch.Tensor:
@@ -188,8 +191,12 @@ class Turn180(Behaviour):
         # the pose's yaw is continuous (unwrapped), so the remaining angle is a plain difference
         return torch.where(self.started, self.target_yaw - stimuli.pose[:, YAW], torch.zeros_like(self.target_yaw))
 
+    def yaw_rate(self, remaining: torch.Tensor) -> torch.Tensor:
+        """The law: yaw rate [rad/s] for the remaining angle ``[N]`` (also stepped by the compiled turn)."""
+        return (self.gain_per_s * remaining).clamp(-self.yaw_rate_max_radps, self.yaw_rate_max_radps)
+
     def response(self, stimuli: Stimuli) -> Response:
-        r = (self.gain_per_s * self._remaining(stimuli)).clamp(-self.yaw_rate_max_radps, self.yaw_rate_max_radps)
+        r = self.yaw_rate(self._remaining(stimuli))
         return response(stimuli, self.priority, surge=(0.0, 1.0), sway=(0.0, 1.0), yaw=(r, 1.0))
 
     def goal_reached(self, stimuli: Stimuli) -> torch.Tensor:
