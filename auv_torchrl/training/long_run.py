@@ -121,11 +121,6 @@ def long_runs(
                 current["altitude"] = target
                 td = env.set_altitude(target, _as_td(r))
                 r.state["altitude"] = td.get("altitude")
-        if compile:  # row-major, as the runner starts: the compiled step's outputs (and a turn's) would recompile it
-            r.state = {
-                k: v if v.is_contiguous() else v.clone(memory_format=torch.contiguous_format)
-                for k, v in r.state.items()
-            }
         if side is not None and r.step_count % checkpoint_every == 0:
             save_side()  # the runner checkpoints after this callback
 

@@ -165,9 +165,6 @@ class BatchedRunner:
             time flat in ``fuse``; the step runs without autograd, so a loss must not need a backward, e.g. an actor
             with an analytic score); ``False`` unrolls them (compile time grows with ``fuse``). ``fuse=1`` compiles
             the one step as before.
-        unroll: with ``loop``, batched steps per iteration of the ``while_loop`` (a divisor of ``fuse``): each
-            iteration pays the loop's own cost (a tensor handle per carried tensor, the body's buffers) once for
-            ``unroll`` steps, but the body's (cold) compile time grows with it. The numbers do not depend on it.
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
@@ -194,11 +191,9 @@ class BatchedRunner:
         fuse: int = 1,
         threads: int = 1,
         loop: bool = True,
-        unroll: int = 1,
     ):
-        for name, v in (("fuse", fuse), ("unroll", unroll)):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
+        if isinstance(fuse, bool) or not isinstance(fuse, int):
+            raise TypeError(f"fuse: expected an int, got {type(fuse).__name__}")
         for name, v in (
             ("runs", runs),
             ("episodes", episodes),
@@ -206,15 +201,11 @@ class BatchedRunner:
             ("block", block),
             ("fuse", fuse),
             ("threads", threads),
-            ("unroll", unroll),
         ):
             if int(v) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {v}")
         if block % fuse:
             raise ValueError(f"fuse: must divide block ({block}) so that no chunk spans two uniform blocks, got {fuse}")
-        if fuse % int(unroll):
-            raise ValueError(f"unroll: must divide fuse ({fuse}), got {unroll}")
-        self.unroll = int(unroll)
         self.learners = [learners] if isinstance(learners, Learner) else list(learners)
         if not self.learners or not all(isinstance(L, Learner) for L in self.learners):
             raise TypeError("learners: expected a Learner or a list of them")
@@ -244,9 +235,10 @@ class BatchedRunner:
         shape = (runs, envs)
         start = env.start_states(self.streams.uniform(env.start_uniforms).reshape(*self.batch, -1))
         self.carry_keys = list(start.keys(include_nested=True, leaves_only=True))
-        # owned (a compiled step writes them) and row-major: the streams deliver event-major draws, and a state
-        # with other strides after the first step would recompile the step
+        # owned and row-major (the streams deliver event-major draws): a compiled step writes them in place, so they
+        # keep the strides its graph was compiled for (_own_state)
         self.state = {k: start.get(k).clone(memory_format=torch.contiguous_format) for k in self.carry_keys}
+        self._owned = dict(self.state)
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_sum = torch.zeros(len(self.metric_keys), *shape, dtype=torch.float64)
         self.ep_count = torch.zeros(runs, dtype=torch.long)  # recorded episodes per run
@@ -352,28 +344,37 @@ class BatchedRunner:
         """``fuse`` transitions of every env. Every env draws its action and a candidate start state each step
         (used only if its episode ends), so the step needs no host sync and each stream stays per-run."""
         k = self.step_count % self.block
+        if self.compiled:
+            self._own_state()
         if k == 0:
             self._u = self.streams.uniform(self.block, self.n_uniforms + self.env.start_uniforms)
         self._run_steps(self._u[:, :, k : k + self.fuse])
         self.step_count += self.fuse
 
+    def _own_state(self) -> None:
+        """Make every carried tensor the runner's own row-major one before a compiled call: the compiled step writes
+        them in place, so they keep the strides its graph was compiled for (its outputs' strides differ, and a state
+        rebound to them would recompile it); a tensor set from outside (a callback's turn, a checkpoint) is copied
+        once."""
+        for key, v in self.state.items():
+            if self._owned.get(key) is not v:
+                self.state[key] = self._owned[key] = v.clone(memory_format=torch.contiguous_format)
+
     def _steps(self, u: torch.Tensor) -> torch.Tensor | None:
         """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]``. Compiled with
         ``loop``: one graph whose ``while_loop`` runs one step's subgraph ``steps`` times (compile time flat in
         ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
-        otherwise the steps unrolled. The loop's body runs ``unroll`` steps."""
+        otherwise the steps unrolled. Compiled, each step writes the carried state in place."""
         if self.compiled and self.loop and u.shape[2] > 1:
-            m = self.unroll if u.shape[2] % self.unroll == 0 else 1
 
             def body(j):
-                for i in range(m):
-                    self._transition(u.index_select(2, (j * m + i).reshape(1)).reshape(*self.batch, -1), in_place=True)
+                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1), in_place=True)
                 return (j + 1,)
 
             with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
-                return while_loop(lambda j: j < u.shape[2] // m, body, (torch.zeros((), dtype=torch.long),))
+                return while_loop(lambda j: j < u.shape[2], body, (torch.zeros((), dtype=torch.long),))
         for j in range(u.shape[2]):
-            self._transition(u[:, :, j].reshape(*self.batch, -1))
+            self._transition(u[:, :, j].reshape(*self.batch, -1), in_place=self.compiled)
         return None
 
     def _update(self, learner: Learner, td: TensorDict, active: torch.Tensor, lrs) -> None:
@@ -395,7 +396,8 @@ class BatchedRunner:
         learner.optimizer.zero_grad(set_to_none=True)
 
     def _transition(self, u: torch.Tensor, in_place: bool = False) -> None:
-        """One batched step; ``in_place``: write the env state into its tensors (a loop's body rebinds nothing)."""
+        """One batched step; ``in_place``: write the env state into its tensors (a loop's body rebinds nothing; a
+        compiled step keeps the state's strides)."""
         td = TensorDict(dict(self.state), batch_size=self.batch)
         active = self.ep_count < self.episodes
         k = 0
@@ -443,8 +445,9 @@ class BatchedRunner:
             for key in self.carry_keys
         }
         if in_place:
-            for key in self.carry_keys:
-                self.state[key].copy_(state[key])
+            with torch.no_grad():  # (the carried state is data: actions and env steps carry no graph)
+                for key in self.carry_keys:
+                    self.state[key].copy_(state[key])
         else:  # new tensors: the step's TensorDict keeps the state it started from
             if not torch.compiler.is_compiling():
                 self.last_step = td  # the step's TensorDict (with "next"), for a run's callback

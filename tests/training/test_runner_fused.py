@@ -11,10 +11,10 @@ from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.runner import BatchedRunner, Learner
 
 
-def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop=True, unroll=1):
+def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop=True, env=None):
     learner = learner or (gpomdp_learner(runs) if envs == 1 else ql_learner(runs))
     return BatchedRunner(
-        Walk(),
+        env or Walk(),
         learner,
         runs=runs,
         episodes=episodes,
@@ -24,7 +24,6 @@ def _runner(fuse, runs=3, envs=1, episodes=12, compile=False, learner=None, loop
         compile=compile,
         fuse=fuse,
         loop=loop,
-        unroll=unroll,
     )
 
 
@@ -83,19 +82,6 @@ def test_fused_interrupted_and_resumed_equals_the_uninterrupted_one_step_run(tmp
         _runner(4, episodes=30).run(checkpoint=ck, resume=True)
 
 
-@pytest.mark.parametrize("envs", [1, 3])
-def test_compiled_loop_with_several_steps_per_iteration_gives_the_one_step_numbers(envs):
-    """A while_loop whose body runs 4 steps (of 8 per call: two iterations) reads the uniforms of steps 4 j .. 4 j + 3
-    in iteration j: the eager one-step run's numbers, one graph."""
-    one, fused = _runner(1, envs=envs), _runner(8, envs=envs, compile=True, unroll=4)
-    assert fused.unroll == 4 and _runner(8).unroll == 1  # (the default)
-    counters.clear()
-    res1, resk = one.run(), fused.run()
-    assert counters["stats"]["unique_graphs"] == 1
-    assert resk.steps == res1.steps
-    _assert_same(one, res1, fused, resk, rtol=1e-9, atol=1e-12)
-
-
 def test_fused_arguments_are_checked():
     with pytest.raises(ValueError, match="fuse: must be >= 1"):
         _runner(0)
@@ -103,12 +89,6 @@ def test_fused_arguments_are_checked():
         _runner(2.0)
     with pytest.raises(ValueError, match="fuse: must divide block"):
         _runner(3)
-    with pytest.raises(ValueError, match=r"unroll: must divide fuse \(4\), got 3"):
-        _runner(4, unroll=3)
-    with pytest.raises(ValueError, match="unroll: must be >= 1"):
-        _runner(4, unroll=0)
-    with pytest.raises(TypeError, match="unroll: expected an int"):
-        _runner(4, unroll=2.0)
     r = _runner(4)
     with pytest.raises(ValueError, match="callback: .*fuse=1"):
         r.run(callback=lambda runner: None)
@@ -271,3 +251,47 @@ def test_compiled_nac_loop_on_the_cartpole_gives_the_eager_one_step_numbers():
     torch.testing.assert_close(
         compiled.learners[0].actor.policy.mean.K, eager.learners[0].actor.policy.mean.K, rtol=1e-9, atol=0
     )
+
+
+def _cartpole_runner(fuse, loop=True):
+    from auv_torchrl.envs import CartPoleEnv, references
+
+    env = CartPoleEnv(max_steps=200)
+    policy = LinearGaussian(4, 1, sigma2=0.1, batch_shape=(3,))
+    with torch.no_grad():
+        policy.mean.K.copy_(torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32))
+    actor = PolicyActor(policy)
+    learner = Learner(actor, GPOMDPLoss(actor, lmbda=0.9), torch.optim.SGD(actor.parameters(), lr=0.01))
+    return BatchedRunner(env, learner, runs=3, episodes=50, seed=0, block=16, compile=True, fuse=fuse, loop=loop)
+
+
+def _row_major(t):
+    return t.stride() == t.clone(memory_format=torch.contiguous_format).stride()
+
+
+@pytest.mark.parametrize("fuse, loop", [(1, True), (4, True), (4, False)])
+def test_compiled_step_keeps_the_carried_state_row_major_and_never_recompiles(fuse, loop):
+    """The cart-pole's ``[runs, 4]`` state comes out of a compiled graph column-major: the runner writes it into its
+    own row-major tensors, so later calls (and a callback that rebinds the state with other strides, as a mission's
+    turn does) hit the first graph; the rebound state changes no number."""
+    r = _cartpole_runner(fuse, loop)
+    r.run(until_step=fuse)  # compiles (another runner's graph would count as a recompile of the same code)
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        r.run(until_step=6 * fuse)
+    assert all(_row_major(v) for v in r.state.values())
+    if fuse > 1:
+        return
+    plain, rebound = _cartpole_runner(1), _cartpole_runner(1)
+    plain.run(until_step=40)
+    rebound.run(until_step=1)
+
+    def column_major(runner):
+        runner.state = {k: v.mT.contiguous().mT if v.dim() == 2 else v.clone() for k, v in runner.state.items()}
+
+    assert not _row_major(rebound.state["state"].mT.contiguous().mT)
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        rebound.run(until_step=40, callback=column_major)
+    assert torch.equal(rebound.learners[0].actor.policy.mean.K, plain.learners[0].actor.policy.mean.K)
+    torch.testing.assert_close(rebound.curves, plain.curves, rtol=0, atol=0, equal_nan=True)
+    assert all(torch.equal(rebound.state[k], plain.state[k]) for k in plain.state)
+
