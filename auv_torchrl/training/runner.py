@@ -276,9 +276,9 @@ class BatchedRunner:
         shape = (runs, envs)
         start = env.start_states(self.streams.uniform(env.start_uniforms).reshape(*self.batch, -1))
         self.carry_keys = list(start.keys(include_nested=True, leaves_only=True))
-        # owned and row-major (the streams deliver event-major draws): a compiled step writes them in place, so they
-        # keep the strides its graph was compiled for (_own_state)
-        self.state = {k: start.get(k).clone(memory_format=torch.contiguous_format) for k in self.carry_keys}
+        self.compiled = bool(compile)
+        # in the layout a compiled step writes (_own_state), so its later calls hit the first call's graph
+        self.state = {k: self._owned_copy(start.get(k)) for k in self.carry_keys}
         self._owned = dict(self.state)
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_sum = torch.zeros(len(self.metric_keys), *shape, dtype=torch.float64)
@@ -292,7 +292,7 @@ class BatchedRunner:
         self._u = None
         self._rows = torch.arange(runs)[:, None].expand(shape)
         self._metric_index = torch.arange(len(self.metric_keys))[:, None, None]
-        self.compiled, self.loop = bool(compile), bool(loop)
+        self.loop = bool(loop)
         if compile:
             self._lrs = [
                 [_sgd_lr(L.optimizer, p) for p in L.loss.online_parameters()]
@@ -393,19 +393,33 @@ class BatchedRunner:
         self.step_count += self.fuse
 
     def _own_state(self) -> None:
-        """Make every carried tensor the runner's own row-major one before a compiled call: the compiled step writes
-        them in place, so they keep the strides its graph was compiled for (its outputs' strides differ, and a state
-        rebound to them would recompile it); a tensor set from outside (a callback's turn, a checkpoint) is copied
-        once."""
+        """Before a compiled call: keep every carried tensor in the strides the graph was compiled for (other strides
+        would recompile it). The while_loop writes the runner's own tensors in place, so a tensor set from outside (a
+        checkpoint, ``runner.state = ...``) is copied once; a one-step (or unrolled) graph returns new tensors, kept
+        as they are when their strides are the first state's, copied into them otherwise (e.g. a callback's turn)."""
+        in_place = self.loop and self.fuse > 1
         for key, v in self.state.items():
-            if self._owned.get(key) is not v:
-                self.state[key] = self._owned[key] = v.clone(memory_format=torch.contiguous_format)
+            if v is self._owned.get(key):
+                continue
+            if in_place or v.stride() != self._owned[key].stride():
+                v = self._owned_copy(v)
+            self.state[key] = self._owned[key] = v
+
+    def _owned_copy(self, v: torch.Tensor) -> torch.Tensor:
+        """A copy of a carried tensor ``[*batch, *event]`` in the layout the runner keeps: compiled, event-major (each
+        component's batch contiguous, as a compiled graph writes its outputs, so its kernels vectorise over the
+        batch); eager, row-major."""
+        if not self.compiled:
+            return v.clone(memory_format=torch.contiguous_format)
+        nb = len(self.batch)
+        order = [*range(nb, v.dim()), *range(nb)]
+        return v.permute(order).contiguous().permute([order.index(i) for i in range(v.dim())])
 
     def _steps(self, u: torch.Tensor) -> torch.Tensor | None:
         """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]``. Compiled with
         ``loop``: one graph whose ``while_loop`` runs one step's subgraph ``steps`` times (compile time flat in
         ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
-        otherwise the steps unrolled. Compiled, each step writes the carried state in place."""
+        otherwise the steps unrolled."""
         if self.compiled and self.loop and u.shape[2] > 1:
 
             def body(j):
@@ -415,7 +429,7 @@ class BatchedRunner:
             with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
                 return while_loop(lambda j: j < u.shape[2], body, (torch.zeros((), dtype=torch.long),))
         for j in range(u.shape[2]):
-            self._transition(u[:, :, j].reshape(*self.batch, -1), in_place=self.compiled)
+            self._transition(u[:, :, j].reshape(*self.batch, -1))
         return None
 
     def _update(self, learner: Learner, td: TensorDict, active: torch.Tensor, lrs) -> None:
@@ -437,8 +451,7 @@ class BatchedRunner:
         learner.optimizer.zero_grad(set_to_none=True)
 
     def _transition(self, u: torch.Tensor, in_place: bool = False) -> None:
-        """One batched step; ``in_place``: write the env state into its tensors (a loop's body rebinds nothing; a
-        compiled step keeps the state's strides)."""
+        """One batched step; ``in_place``: write the env state into its tensors (a loop's body rebinds nothing)."""
         td = TensorDict(dict(self.state), batch_size=self.batch)
         active = self.ep_count < self.episodes
         k = 0
@@ -486,9 +499,8 @@ class BatchedRunner:
             for key in self.carry_keys
         }
         if in_place:
-            with torch.no_grad():  # (the carried state is data: actions and env steps carry no graph)
-                for key in self.carry_keys:
-                    self.state[key].copy_(state[key])
+            for key in self.carry_keys:
+                self.state[key].copy_(state[key])
         else:  # new tensors: the step's TensorDict keeps the state it started from
             if not torch.compiler.is_compiling():
                 self.last_step = td  # the step's TensorDict (with "next"), for a run's callback

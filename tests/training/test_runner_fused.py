@@ -265,32 +265,34 @@ def _cartpole_runner(fuse, loop=True):
     return BatchedRunner(env, learner, runs=3, episodes=50, seed=0, block=16, compile=True, fuse=fuse, loop=loop)
 
 
-def _row_major(t):
-    return t.stride() == t.clone(memory_format=torch.contiguous_format).stride()
+def _event_major(t, nb=1):
+    """Each component's batch contiguous: the layout a compiled graph writes its ``[runs, n]`` outputs in."""
+    return t.stride() == t.movedim(-1, 0).contiguous().movedim(0, -1).stride() if t.dim() > nb else True
 
 
 @pytest.mark.parametrize("fuse, loop", [(1, True), (4, True), (4, False)])
-def test_compiled_step_keeps_the_carried_state_row_major_and_never_recompiles(fuse, loop):
-    """The cart-pole's ``[runs, 4]`` state comes out of a compiled graph column-major: the runner writes it into its
-    own row-major tensors, so later calls (and a callback that rebinds the state with other strides, as a mission's
-    turn does) hit the first graph; the rebound state changes no number."""
+def test_compiled_step_keeps_the_carried_state_in_its_strides_and_never_recompiles(fuse, loop):
+    """The cart-pole's ``[runs, 4]`` state comes out of a compiled graph event-major, the layout the runner starts
+    it in: later calls (and a callback that rebinds the state with other strides, as a mission's turn does) hit the
+    first graph, and the rebound state changes no number."""
     r = _cartpole_runner(fuse, loop)
+    assert all(_event_major(v) for v in r.state.values())
     r.run(until_step=fuse)  # compiles (another runner's graph would count as a recompile of the same code)
     with torch._dynamo.config.patch(error_on_recompile=True):
         r.run(until_step=6 * fuse)
-    assert all(_row_major(v) for v in r.state.values())
+    assert all(_event_major(v) for v in r.state.values())
     if fuse > 1:
         return
     plain, rebound = _cartpole_runner(1), _cartpole_runner(1)
     plain.run(until_step=40)
     rebound.run(until_step=1)
 
-    def column_major(runner):
-        runner.state = {k: v.mT.contiguous().mT if v.dim() == 2 else v.clone() for k, v in runner.state.items()}
+    def other_strides(runner):  # row-major copies of the event-major state
+        runner.state = {k: v.contiguous() if v.dim() == 2 else v.clone() for k, v in runner.state.items()}
 
-    assert not _row_major(rebound.state["state"].mT.contiguous().mT)
+    assert not _event_major(rebound.state["state"].contiguous())
     with torch._dynamo.config.patch(error_on_recompile=True):
-        rebound.run(until_step=40, callback=column_major)
+        rebound.run(until_step=40, callback=other_strides)
     assert torch.equal(rebound.learners[0].actor.policy.mean.K, plain.learners[0].actor.policy.mean.K)
     torch.testing.assert_close(rebound.curves, plain.curves, rtol=0, atol=0, equal_nan=True)
     assert all(torch.equal(rebound.state[k], plain.state[k]) for k in plain.state)
