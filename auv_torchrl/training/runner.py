@@ -413,7 +413,9 @@ class BatchedRunner:
             return v.clone(memory_format=torch.contiguous_format)
         nb = len(self.batch)
         order = [*range(nb, v.dim()), *range(nb)]
-        return v.permute(order).contiguous().permute([order.index(i) for i in range(v.dim())])
+        # (a fresh tensor: .contiguous() would keep the strides of size-1 dims, which a compiled graph's guards check)
+        out = torch.empty([v.shape[i] for i in order], dtype=v.dtype, device=v.device)
+        return out.permute([order.index(i) for i in range(v.dim())]).copy_(v)
 
     def _steps(self, u: torch.Tensor) -> torch.Tensor | None:
         """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]``. Compiled with
