@@ -401,7 +401,7 @@ class BatchedRunner:
         for key, v in self.state.items():
             if v is self._owned.get(key):
                 continue
-            if in_place or v.stride() != self._owned[key].stride():
+            if in_place or key not in self._owned or v.stride() != self._owned[key].stride():
                 v = self._owned_copy(v)
             self.state[key] = self._owned[key] = v
 
