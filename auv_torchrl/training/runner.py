@@ -125,6 +125,47 @@ def _sgd_lr(optimizer: torch.optim.Optimizer, p: torch.Tensor) -> float:
     raise ValueError("optimizer: does not hold the loss's parameters")
 
 
+@contextlib.contextmanager
+def subgraph_allocations_planned():
+    """While it is entered, inductor's memory planning drops the allocation of every buffer that a subgraph's kernels
+    fused away, as it does for the outer graph's. It checks a line's buffer against the outer graph's
+    ``removed_buffers`` only, so the body of a compiled ``while_loop`` (C++ wrapper) allocates and frees, every
+    iteration, buffers that no kernel touches (the values its in-place updates write straight into the carried
+    tensors). Each planning line is checked against the graph that emitted it. Changes no kernel, so no number; a
+    torch without these planning lines is left alone."""
+    try:
+        from torch._inductor.codegen import wrapper
+        from torch._inductor.virtualized import V
+
+        classes = [wrapper.AllocateLine, wrapper.FreeIfNotReusedLine]
+        null = wrapper.NullLine
+    except (ImportError, AttributeError):
+        yield
+        return
+    saved = [(cls, cls.__post_init__, cls.plan) for cls in classes]
+
+    def patched(post, plan):
+        def post_init(self):
+            post(self)
+            self.emitting_graph = V.graph
+
+        def plan_line(self, state):
+            graph = getattr(self, "emitting_graph", None)
+            if graph is not None and graph is not V.graph and self.node.get_name() in graph.removed_buffers:
+                return null(self.wrapper)
+            return plan(self, state)
+
+        return post_init, plan_line
+
+    try:
+        for cls, post, plan in saved:
+            cls.__post_init__, cls.plan = patched(post, plan)
+        yield
+    finally:
+        for cls, post, plan in saved:
+            cls.__post_init__, cls.plan = post, plan
+
+
 def _idle_masked(g: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
     """``g [runs, ...]`` with the rows of idle runs zeroed (a sparse ``g`` by its values' run index)."""
     if g.is_sparse:
@@ -165,9 +206,6 @@ class BatchedRunner:
             time flat in ``fuse``; the step runs without autograd, so a loss must not need a backward, e.g. an actor
             with an analytic score); ``False`` unrolls them (compile time grows with ``fuse``). ``fuse=1`` compiles
             the one step as before.
-        unroll: with ``loop``, batched steps per iteration of the ``while_loop`` (a divisor of ``fuse``): each
-            iteration pays the loop's own cost (a tensor handle per carried tensor, the body's buffers) once for
-            ``unroll`` steps, but the body's (cold) compile time grows with it. The numbers do not depend on it.
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
@@ -194,11 +232,9 @@ class BatchedRunner:
         fuse: int = 1,
         threads: int = 1,
         loop: bool = True,
-        unroll: int = 1,
     ):
-        for name, v in (("fuse", fuse), ("unroll", unroll)):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
+        if isinstance(fuse, bool) or not isinstance(fuse, int):
+            raise TypeError(f"fuse: expected an int, got {type(fuse).__name__}")
         for name, v in (
             ("runs", runs),
             ("episodes", episodes),
@@ -206,15 +242,11 @@ class BatchedRunner:
             ("block", block),
             ("fuse", fuse),
             ("threads", threads),
-            ("unroll", unroll),
         ):
             if int(v) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {v}")
         if block % fuse:
             raise ValueError(f"fuse: must divide block ({block}) so that no chunk spans two uniform blocks, got {fuse}")
-        if fuse % int(unroll):
-            raise ValueError(f"unroll: must divide fuse ({fuse}), got {unroll}")
-        self.unroll = int(unroll)
         self.learners = [learners] if isinstance(learners, Learner) else list(learners)
         if not self.learners or not all(isinstance(L, Learner) for L in self.learners):
             raise TypeError("learners: expected a Learner or a list of them")
@@ -244,9 +276,10 @@ class BatchedRunner:
         shape = (runs, envs)
         start = env.start_states(self.streams.uniform(env.start_uniforms).reshape(*self.batch, -1))
         self.carry_keys = list(start.keys(include_nested=True, leaves_only=True))
-        # owned (a compiled step writes them) and row-major: the streams deliver event-major draws, and a state
-        # with other strides after the first step would recompile the step
-        self.state = {k: start.get(k).clone(memory_format=torch.contiguous_format) for k in self.carry_keys}
+        self.compiled = bool(compile)
+        # in the layout a compiled step writes (_own_state), so its later calls hit the first call's graph
+        self.state = {k: self._owned_copy(start.get(k)) for k in self.carry_keys}
+        self._owned = dict(self.state)
         self.ep_len = torch.zeros(shape, dtype=torch.long)
         self.ep_sum = torch.zeros(len(self.metric_keys), *shape, dtype=torch.float64)
         self.ep_count = torch.zeros(runs, dtype=torch.long)  # recorded episodes per run
@@ -259,7 +292,7 @@ class BatchedRunner:
         self._u = None
         self._rows = torch.arange(runs)[:, None].expand(shape)
         self._metric_index = torch.arange(len(self.metric_keys))[:, None, None]
-        self.compiled, self.loop = bool(compile), bool(loop)
+        self.loop = bool(loop)
         if compile:
             self._lrs = [
                 [_sgd_lr(L.optimizer, p) for p in L.loss.online_parameters()]
@@ -352,26 +385,51 @@ class BatchedRunner:
         """``fuse`` transitions of every env. Every env draws its action and a candidate start state each step
         (used only if its episode ends), so the step needs no host sync and each stream stays per-run."""
         k = self.step_count % self.block
+        if self.compiled:
+            self._own_state()
         if k == 0:
             self._u = self.streams.uniform(self.block, self.n_uniforms + self.env.start_uniforms)
         self._run_steps(self._u[:, :, k : k + self.fuse])
         self.step_count += self.fuse
 
+    def _own_state(self) -> None:
+        """Before a compiled call: keep every carried tensor in the strides the graph was compiled for (other strides
+        would recompile it). The while_loop writes the runner's own tensors in place, so a tensor set from outside (a
+        checkpoint, ``runner.state = ...``) is copied once; a one-step (or unrolled) graph returns new tensors, kept
+        as they are when their strides are the first state's, copied into them otherwise (e.g. a callback's turn)."""
+        in_place = self.loop and self.fuse > 1
+        for key, v in self.state.items():
+            if v is self._owned.get(key):
+                continue
+            if in_place or key not in self._owned or v.stride() != self._owned[key].stride():
+                v = self._owned_copy(v)
+            self.state[key] = self._owned[key] = v
+
+    def _owned_copy(self, v: torch.Tensor) -> torch.Tensor:
+        """A copy of a carried tensor ``[*batch, *event]`` in the layout the runner keeps: compiled, event-major (each
+        component's batch contiguous, as a compiled graph writes its outputs, so its kernels vectorise over the
+        batch); eager, row-major."""
+        if not self.compiled:
+            return v.clone(memory_format=torch.contiguous_format)
+        nb = len(self.batch)
+        order = [*range(nb, v.dim()), *range(nb)]
+        # (a fresh tensor: .contiguous() would keep the strides of size-1 dims, which a compiled graph's guards check)
+        out = torch.empty([v.shape[i] for i in order], dtype=v.dtype, device=v.device)
+        return out.permute([order.index(i) for i in range(v.dim())]).copy_(v)
+
     def _steps(self, u: torch.Tensor) -> torch.Tensor | None:
         """``u.shape[2]`` batched steps in a row from the uniforms ``u [runs, envs, steps, n]``. Compiled with
         ``loop``: one graph whose ``while_loop`` runs one step's subgraph ``steps`` times (compile time flat in
         ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
-        otherwise the steps unrolled. The loop's body runs ``unroll`` steps."""
+        otherwise the steps unrolled."""
         if self.compiled and self.loop and u.shape[2] > 1:
-            m = self.unroll if u.shape[2] % self.unroll == 0 else 1
 
             def body(j):
-                for i in range(m):
-                    self._transition(u.index_select(2, (j * m + i).reshape(1)).reshape(*self.batch, -1), in_place=True)
+                self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1), in_place=True)
                 return (j + 1,)
 
             with torch.no_grad():  # (a loop's body may write tensors in place only without autograd)
-                return while_loop(lambda j: j < u.shape[2] // m, body, (torch.zeros((), dtype=torch.long),))
+                return while_loop(lambda j: j < u.shape[2], body, (torch.zeros((), dtype=torch.long),))
         for j in range(u.shape[2]):
             self._transition(u[:, :, j].reshape(*self.batch, -1))
         return None
@@ -536,6 +594,7 @@ class BatchedRunner:
             import torch._inductor.config as inductor_config
 
             wrapper.enter_context(inductor_config.patch(cpp_wrapper=True))
+            wrapper.enter_context(subgraph_allocations_planned())  # (a while_loop body's unused buffers)
             # every runner of a process (a recipe's learners, a sweep worker's trials) compiles the same code
             # object with its own shapes: past dynamo's recompile limit (8) it would silently run eager
             wrapper.enter_context(
