@@ -14,8 +14,8 @@ Metric: steps to the goal per episode (200 when the cap is hit; lower is better)
 
 QL needs ~1e7 episodes in the thesis, out of reach for 100 runs here: its full preset runs fewer
 runs, each with many envs feeding its one table (a run's episodes are numbered in the order they
-start), for 5e6 episodes per run (half the thesis's budget; ``--ql-episodes 10000000`` runs the thesis's, README gives
-its time). ``report.md`` states exactly what ran.
+start), for the thesis's 1e7 episodes per run (``--ql-episodes 5000000`` runs half of it; README gives both
+levels). ``report.md`` states exactly what ran.
 
 GPOMDP at the thesis's settings does not learn here: with r = -1 on almost every step and no baseline,
 alpha r z is a zero-mean random walk of ~alpha / (1 - lambda) = 5 logit units per action, which
@@ -85,9 +85,9 @@ class Args:
     """independent QL runs (fewer than the thesis's 100 to fit ~15 minutes)"""
     ql_envs: int = 1000
     """envs feeding each QL run's table"""
-    ql_episodes: int = 5_000_000
-    """QL episodes per run, summed over its envs (the thesis needs ~1e7: ``--ql-episodes 10000000``; with 1e7 the
-    epsilon-greedy level is 5e6's and the greedy one within its interval, README)"""
+    ql_episodes: int = 10_000_000
+    """QL episodes per run, summed over its envs (the thesis's ~1e7; at 5e6 the epsilon-greedy level is already
+    1e7's, the greedy one within its interval, README)"""
     ql_epsilon: float = 0.3
     """QL exploration rate (6.1.2)"""
     ql_gamma: float = 0.95
@@ -191,6 +191,7 @@ def main(args: Args) -> dict:
             seed=args.seed,
             metrics="steps",
             block=128,
+            fuse=128,  # 128 steps per compiled call, one while_loop: ~1.15x over fuse 1, the same tables
             compile=args.compile,
         )
 
