@@ -136,7 +136,7 @@ def throughput(
     from this process's CPU time), and the graphs compiled (1 unless something recompiles). A recipe steps its
     whole run in one ``run`` call, so the cost of a call that takes no step (``run_call_s``: its setup and the
     result's copy of the curves, 40 MB for mountain car's 100 x 50000 episodes) is timed apart and taken out of
-    each timing."""
+    each timing (where the timing is more than twice it: ``run_call_subtracted``)."""
     runner = _runner(case, n, compile, fuse, envs, loop)
     per_step = runner.runs * runner.envs
     steps = max(runner.block, steps // runner.block * runner.block)
@@ -155,10 +155,14 @@ def throughput(
         start, t0, c0 = runner.step_count, time.perf_counter(), time.process_time()
         runner.run(until_step=start + steps)
         best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
+    # the no-step call is taken out only where the steps clearly dominate it: under load the two minima come from
+    # different calls, and a difference near zero would print an absurd rate (then the whole time, a lower bound)
+    subtract = best > 2 * call and best_cpu > 2 * call_cpu
     return {
-        "run_steps_per_s": per_step * steps / max(best - call, 1e-9),
-        "cpu_run_steps_per_s": per_step * steps / max(best_cpu - call_cpu, 1e-9),
+        "run_steps_per_s": per_step * steps / (best - call if subtract else best),
+        "cpu_run_steps_per_s": per_step * steps / (best_cpu - call_cpu if subtract else best_cpu),
         "run_call_s": call,
+        "run_call_subtracted": subtract,
         "warm_up_s": compile_s,
         "graphs": counters["stats"]["unique_graphs"] - graphs,
     }
