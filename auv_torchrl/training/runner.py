@@ -125,47 +125,6 @@ def _sgd_lr(optimizer: torch.optim.Optimizer, p: torch.Tensor) -> float:
     raise ValueError("optimizer: does not hold the loss's parameters")
 
 
-@contextlib.contextmanager
-def subgraph_allocations_planned():
-    """While it is entered, inductor's memory planning drops the allocation of every buffer that a subgraph's kernels
-    fused away, as it does for the outer graph's. It checks a line's buffer against the outer graph's
-    ``removed_buffers`` only, so the body of a compiled ``while_loop`` (C++ wrapper) allocates and frees, every
-    iteration, buffers that no kernel touches (the values its in-place updates write straight into the carried
-    tensors). Each planning line is checked against the graph that emitted it. Changes no kernel, so no number; a
-    torch without these planning lines is left alone."""
-    try:
-        from torch._inductor.codegen import wrapper
-        from torch._inductor.virtualized import V
-
-        classes = [wrapper.AllocateLine, wrapper.FreeIfNotReusedLine]
-        null = wrapper.NullLine
-    except (ImportError, AttributeError):
-        yield
-        return
-    saved = [(cls, cls.__post_init__, cls.plan) for cls in classes]
-
-    def patched(post, plan):
-        def post_init(self):
-            post(self)
-            self.emitting_graph = V.graph
-
-        def plan_line(self, state):
-            graph = getattr(self, "emitting_graph", None)
-            if graph is not None and graph is not V.graph and self.node.get_name() in graph.removed_buffers:
-                return null(self.wrapper)
-            return plan(self, state)
-
-        return post_init, plan_line
-
-    try:
-        for cls, post, plan in saved:
-            cls.__post_init__, cls.plan = patched(post, plan)
-        yield
-    finally:
-        for cls, post, plan in saved:
-            cls.__post_init__, cls.plan = post, plan
-
-
 def _idle_masked(g: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
     """``g [runs, ...]`` with the rows of idle runs zeroed (a sparse ``g`` by its values' run index)."""
     if g.is_sparse:
@@ -594,7 +553,6 @@ class BatchedRunner:
             import torch._inductor.config as inductor_config
 
             wrapper.enter_context(inductor_config.patch(cpp_wrapper=True))
-            wrapper.enter_context(subgraph_allocations_planned())  # (a while_loop body's unused buffers)
             # every runner of a process (a recipe's learners, a sweep worker's trials) compiles the same code
             # object with its own shapes: past dynamo's recompile limit (8) it would silently run eager
             wrapper.enter_context(

@@ -296,27 +296,3 @@ def test_compiled_step_keeps_the_carried_state_in_its_strides_and_never_recompil
     assert torch.equal(rebound.learners[0].actor.policy.mean.K, plain.learners[0].actor.policy.mean.K)
     torch.testing.assert_close(rebound.curves, plain.curves, rtol=0, atol=0, equal_nan=True)
     assert all(torch.equal(rebound.state[k], plain.state[k]) for k in plain.state)
-
-
-def test_compiled_loop_body_allocates_only_buffers_its_kernels_use():
-    """Inductor fuses the loop body's in-place bookkeeping into kernels that write the carried tensors directly; the
-    buffers it fused away must not be allocated (and freed) every iteration (``subgraph_allocations_planned``)."""
-    import re
-
-    from torch._inductor.utils import run_and_get_code
-
-    r = _runner(8, compile=True)
-    with torch._inductor.config.patch(force_disable_caches=True):  # (a cached graph gives no code to read)
-        _, codes = run_and_get_code(lambda: r.run(until_step=8))
-    code = "\n".join(codes)
-    allocated = re.findall(r"aoti_torch_empty_strided\([^;]*&(while_loop_body_\w+?)_handle\)\);", code)
-    assert allocated  # (the body's code was read: at least its counter)
-    for name in allocated:
-        uses = [
-            line
-            for line in code.splitlines()
-            if re.search(rf"\b{name}\b(?!_handle)", line)
-            and f"RAIIAtenTensorHandle {name}(" not in line
-            and f"{name}.reset()" not in line
-        ]
-        assert uses, f"{name} is allocated but never used"
