@@ -277,8 +277,8 @@ def nac_gains(state: dict) -> np.ndarray:
 
 STEP1_FUSE = {"nac": 8, "gpomdp": 1}
 """Step 1's batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop; fuse=1's numbers; NAC: 8 divides
-``maintain_every``). The barycentric GPOMDP steps one at a time: its sparse ``index_add_`` update is lost inside the
-compiled while_loop (its node values stay at their start)."""
+``maintain_every``). The barycentric GPOMDP steps one at a time, as in its recorded full run (a compiled fuse=16 gave
+fuse=1's node values bit for bit in a check, but its records ran fuse=1)."""
 
 
 def step1(args: Args, out: Path):
