@@ -8,10 +8,14 @@ STAMP := $(VENV)/.installed-stamp
 PRESET ?= quick
 OUT ?= results
 
-.PHONY: setup lint test demo bench clean
-
 # The thesis's experiments, chapter 4 then chapter 6; two_step (6.4) is the main result.
 RECIPES := identification mountain_car cable_tracking_sim cartpole policy_gradients two_step vision mission
+# The order `make demo` starts them in: longest first (full presets' wall times), so JOBS lanes end together.
+DEMO_ORDER := mountain_car two_step cable_tracking_sim policy_gradients cartpole vision identification mission
+# Recipes run side by side (each steps on one torch thread); JOBS=1 runs them one after another.
+JOBS ?= 2
+
+.PHONY: setup lint test demo $(addprefix demo-,$(RECIPES)) bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,12 +33,19 @@ lint: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -n 2 -q
 
-# PRESET=quick (default): every recipe's under-a-minute preset; PRESET=full: the thesis's scale.
+# PRESET=quick (default): every recipe's under-a-minute preset; PRESET=full: the thesis's scale. Each recipe's
+# output goes to $(OUT)/<recipe>.log (progress bars show on a terminal only); a failure prints its log's tail
+# and stops the demo.
 demo: $(STAMP)
-	@for r in $(RECIPES); do \
-		echo "== recipes/$$r.py ($(PRESET)) -> $(OUT)/$$r"; \
-		$(PY) recipes/$$r.py $(if $(filter quick,$(PRESET)),--quick,) --out $(OUT)/$$r || exit 1; \
-	done
+	@mkdir -p $(OUT)
+	@$(MAKE) --no-print-directory -j$(JOBS) $(addprefix demo-,$(DEMO_ORDER))
+
+$(addprefix demo-,$(RECIPES)): demo-%: $(STAMP)
+	@echo "== recipes/$*.py ($(PRESET)) -> $(OUT)/$* (log $(OUT)/$*.log)"
+	@start=$$(date +%s); \
+	if $(PY) recipes/$*.py $(if $(filter quick,$(PRESET)),--quick,) --out $(OUT)/$* > $(OUT)/$*.log 2>&1; \
+	then echo "   recipes/$*.py done in $$(( $$(date +%s) - start )) s"; \
+	else echo "!! recipes/$*.py failed (log $(OUT)/$*.log):"; tail -n 20 $(OUT)/$*.log; exit 1; fi
 
 # Printed tables + JSON in benchmarks/results/ (one thread: compare ratios within one run).
 bench: $(STAMP)

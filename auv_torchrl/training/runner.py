@@ -539,7 +539,7 @@ class BatchedRunner:
         bar = tqdm(
             total=self.runs * self.episodes,
             initial=int(self.ep_count.sum()),
-            disable=not progress,
+            disable=None if progress else True,  # None: a bar only on a terminal, none in a log file
             desc=progress if isinstance(progress, str) else None,
             unit="ep",
             mininterval=1.0,
