@@ -11,12 +11,14 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from auv_torchrl.checks import check_finite, check_rate
+from auv_torchrl.objectives import _lstdq_kernel
 from auv_torchrl.objectives._base import ACTOR_LOSS, EpisodicLoss, check_reduction
 from auv_torchrl.objectives.keys import as_data, next_key, read
 from auv_torchrl.objectives.scores import actor_parameters, flatten, n_per_run, run_surrogates, scores, unflatten
 
 SHERMAN_MORRISON = "sherman_morrison"
 SOLVERS = ("ridge", "lu", SHERMAN_MORRISON)
+KERNELS = ("fused", "torch")
 MAINTAIN_EVERY = 1000
 """``NACLoss``'s default ``maintain_every``: transitions between refactorisations of the Sherman-Morrison inverse."""
 
@@ -83,6 +85,14 @@ class LSTDQ(nn.Module):
       ``refactorise()``) are in the state_dict; a checkpoint of another solver loads (the inverse is then
       rebuilt from A at the next solve), and this one's loads into another solver.
 
+    ``kernel`` (``"sherman_morrison"`` only): how ``step`` does the O(D^2) part of a transition (the accumulation of
+    z, A, b, the rank-one update of A^-1 with its denominator test, the refined tau with its drift test).
+    ``"fused"`` (the default where it applies: float64 statistics on the CPU): one C++ op, ``_lstdq_kernel``, that
+    does it per run in one pass; ``"torch"``: the same arithmetic as batched torch ops (the reference; always used
+    by ``accumulate`` and ``solve`` called apart, and on other devices). Both take the same decisions and agree to
+    rounding (the reductions' summation order). Where the op cannot be built (no C++ compiler) ``"fused"`` warns
+    once and is ``"torch"``.
+
     ``n_noise`` (0 in Algorithm 10): extra advantage features beside the score, e.g. ``NACLoss(noise_features=True)``'s
     exploration-noise features; they enter phi_hat (next to the score) and phi_tilde (as 0), their weights are
     solved with [v, w] but are not part of w (neither the angle test nor the actor step see them).
@@ -109,8 +119,12 @@ class LSTDQ(nn.Module):
         sm_drift: float = 1e-4,
         n_noise: int = 0,
         refactorise_every: int | None = None,
+        kernel: str = "fused",
     ):
         super().__init__()
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel: must be one of {KERNELS}, got {kernel!r}")
+        self.kernel = kernel
         if int(n_noise) < 0:
             raise ValueError(f"n_noise: must be >= 0 extra advantage features, got {n_noise}")
         self.n_noise = int(n_noise)
@@ -145,6 +159,8 @@ class LSTDQ(nn.Module):
         if refactorise_every is not None and int(refactorise_every) < 1:
             raise ValueError(f"refactorise_every: must be >= 1 transitions or None, got {refactorise_every}")
         self.refactorise_every = None if refactorise_every is None else int(refactorise_every)
+        # the op is built or loaded here, not inside a trace (and warns once if it cannot be)
+        self._kernel_built = solver == SHERMAN_MORRISON and kernel == "fused" and _lstdq_kernel.available()
         if solver == SHERMAN_MORRISON:
             self.register_buffer("A_inv", torch.zeros(*B, D, D, dtype=torch.float64))
             self.register_buffer("inv_ok", torch.zeros(B, dtype=torch.bool))
@@ -171,6 +187,10 @@ class LSTDQ(nn.Module):
             for name in self._SM_BUFFERS:
                 state_dict[prefix + name] = torch.zeros_like(getattr(self, name))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _fused(self) -> bool:
+        """Whether ``step`` uses the fused op (``kernel``): Sherman-Morrison, float64, CPU, and the op built."""
+        return self._kernel_built and self.z.dtype == torch.float64 and self.A.device.type == "cpu"
 
     def refactorise(self) -> None:
         """Sherman-Morrison: A^-1 afresh from A (equilibrated LU, O(D^3)), dropping the rounding the rank-one
@@ -201,6 +221,16 @@ class LSTDQ(nn.Module):
     def accumulate(self, phi, phi_next, score, reward, terminal, start, noise=None) -> None:
         """Eqs. 2.49-2.51 for one transition per run: phi, phi_next ``[*B, n_critic]``, score ``[*B, n_actor]``,
         reward ``[*B]``, terminal and start ``[*B]`` bool; noise ``[*B, n_noise]`` (only with ``n_noise``)."""
+        phi_hat, d, reward = self._features(phi, phi_next, score, reward, terminal, noise)
+        self.z.mul_(self.lmbda).masked_fill_(start.unsqueeze(-1), 0.0).add_(phi_hat)
+        self.A.add_(self.z.unsqueeze(-1) * d.unsqueeze(-2))
+        self.b.add_(self.z * reward.unsqueeze(-1))
+        if self.solver == SHERMAN_MORRISON:
+            self._rank_one(self.z.to(torch.float64), d.to(torch.float64))
+
+    def _features(self, phi, phi_next, score, reward, terminal, noise):
+        """(phi_hat, d = phi_hat - gamma phi_tilde, reward) in the statistics' dtype (eqs. 2.49-2.50), the inputs
+        checked."""
         B = self.batch_shape
         if (noise is None) != (self.n_noise == 0):
             raise ValueError(f"noise: needed exactly when n_noise > 0 (n_noise = {self.n_noise})")
@@ -219,12 +249,7 @@ class LSTDQ(nn.Module):
         phi_hat = torch.cat([phi.to(dt), advantage.to(dt)], -1)
         phi_next = phi_next.masked_fill(terminal.unsqueeze(-1), 0.0).to(dt)
         phi_tilde = torch.cat([phi_next, torch.zeros_like(advantage, dtype=dt)], -1)
-        self.z.mul_(self.lmbda).masked_fill_(start.unsqueeze(-1), 0.0).add_(phi_hat)
-        d = phi_hat - self.gamma * phi_tilde
-        self.A.add_(self.z.unsqueeze(-1) * d.unsqueeze(-2))
-        self.b.add_(self.z * reward.to(dt).unsqueeze(-1))
-        if self.solver == SHERMAN_MORRISON:
-            self._rank_one(self.z.to(torch.float64), d.to(torch.float64))
+        return phi_hat, phi_hat - self.gamma * phi_tilde, reward.to(dt)
 
     def solve(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(v ``[*B, n_critic]``, w ``[*B, n_actor]``) solving A [v, w] = b (``solver``)."""
@@ -244,6 +269,12 @@ class LSTDQ(nn.Module):
         delta = _matvec(Ai, b - _matvec(A, tau))
         tau = tau + delta
         good = self.inv_ok & torch.isfinite(tau).all(-1) & (delta.norm(dim=-1) <= self.sm_drift * tau.norm(dim=-1))
+        return self._settle(A, b, tau, good)
+
+    def _settle(self, A, b, tau, good) -> torch.Tensor:
+        """The refactorisation branch of ``_solve_inverse`` from the refined (tau, good): the runs not good, and
+        every run when the periodic refactorisation is due, get a fresh inverse (``torch.cond``); returns tau."""
+        Ai = self.A_inv
         keep = good  # the runs whose inverse is kept
         if self.refactorise_every is not None:  # the periodic refactorisation, in the same branch
             due = self.since_refactorise >= self.refactorise_every
@@ -334,8 +365,18 @@ class LSTDQ(nn.Module):
 
     def step(self, phi, phi_next, score, reward, terminal, start, noise=None) -> dict[str, torch.Tensor]:
         """Algorithm 10's critic for one transition per run: accumulate, solve, gate. Returns v, w, angle, stepped."""
-        self.accumulate(phi, phi_next, score, reward, terminal, start, noise)
-        v, w = self.solve()
+        if self._fused():
+            phi_hat, d, reward = self._features(phi, phi_next, score, reward, terminal, noise)
+            tau, good = _lstdq_kernel.lstdq_sm_step(
+                self.z, self.A, self.b, self.A_inv, self.inv_ok, phi_hat, d, reward, start.bool(),
+                self.lmbda, self.sm_rtol, self.sm_drift,
+            )  # fmt: skip
+            self.since_refactorise.add_(1)
+            tau = self._settle(self.A, self.b, tau, good)
+            v, w = tau[..., : self.n_critic], tau[..., self.n_critic : self.n_critic + self.n_actor]
+        else:
+            self.accumulate(phi, phi_next, score, reward, terminal, start, noise)
+            v, w = self.solve()
         angle, stepped = self.gate(w)
         return {"v": v, "w": w, "angle": angle, "stepped": stepped}
 
