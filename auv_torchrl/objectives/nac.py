@@ -435,6 +435,8 @@ class NACLoss(EpisodicLoss):
             done by the step itself (``LSTDQ(refactorise_every=)``: in the compiled graph, so at any runner
             ``fuse``); ``None``: only the in-step ones, on a tiny denominator or drift. The attribute is ``None``
             for the other solvers, which need no upkeep.
+        kernel: ``LSTDQ``'s, for the ``"sherman_morrison"`` critic's step: ``"fused"`` (default: one C++ op per
+            transition) or ``"torch"`` (the same arithmetic as batched torch ops).
         reduction: ``"sum"`` (the thesis's step, default), ``"mean"`` or ``"none"`` (per transition).
         max_kl: a KL trust region on the actor step (a safeguard against runaway from an ill-conditioned
             A^-1 b; not in the thesis, off by default). F = running mean of score score^T per run (the Fisher
@@ -506,6 +508,7 @@ class NACLoss(EpisodicLoss):
         fisher_rate: float = 1e-3,
         step_size: float | None = None,
         noise_features: bool = False,
+        kernel: str = "fused",
     ):
         self._functional = False
         super().__init__()
@@ -536,6 +539,7 @@ class NACLoss(EpisodicLoss):
             solver=solver,
             n_noise=n_noise,
             refactorise_every=self.maintain_every,
+            kernel=kernel,
         )
         self._forget_envs()
         self._init_trust_region(max_kl, fisher_rate, step_size)
@@ -593,15 +597,6 @@ class NACLoss(EpisodicLoss):
             if saved is not None:
                 setattr(self, name, torch.zeros_like(saved))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
-    def maintain(self) -> None:
-        """The runner's upkeep hook (``maintain_every``): refactorise the ``"sherman_morrison"`` critic's A^-1 if
-        ``maintain_every`` transitions have passed since the last time. The step already does this itself (in
-        ``LSTDQ``'s solve, inside the compiled graph), so a runner's call between chunks finds nothing due and costs
-        one host read; for the other solvers it does nothing."""
-        lstdq = self.lstdq
-        if self.maintain_every is not None and int(lstdq.since_refactorise) >= self.maintain_every:
-            lstdq.refactorise()
 
     def reset(self) -> None:
         """Forget the critic's statistics, the episode state and the envs followed (a fresh learner with the same

@@ -44,7 +44,7 @@ def rel(a, b):
 
 def test_sherman_morrison_is_the_lu_solve_on_the_cartpole_over_a_million_transitions():
     """200 runs x 5000 steps of the cart-pole (cond(A) ~1e8): w from the kept A^-1 (refactorised every 1000
-    transitions, as NACLoss.maintain does) is the LU solve of the same A, b to 1e-8 relative at every check
+    transitions, as the step's periodic refactorisation does) is the LU solve of the same A, b to 1e-8 relative at every check
     once A is no worse conditioned than the issue's 1e8 regime, and both are the Lyapunov truth."""
     n, T, every = 200, 5000, 1000
     K = 0.5 * references.cartpole_lqr()[0]
@@ -228,25 +228,18 @@ def test_state_dict_round_trip_keeps_the_inverse_and_loads_across_solvers():
     torch.testing.assert_close(sm(td)["w"], lu(td)["w"], rtol=0, atol=0)
 
 
-def test_maintain_interface_and_forward_maintains_itself():
-    """maintain_every / maintain(): the runner's upkeep hook (a callback here), and forward over [R, T] calls it
-    every maintain_every transitions. The other solvers need none (maintain_every None, maintain a no-op)."""
+def test_maintain_every_is_the_steps_own_refactorisation_interval():
+    """maintain_every: the step refactorises every maintain_every transitions by itself (no upkeep hook: NACLoss has
+    no maintain() for a runner to call), through the runner and through forward over [R, T]. The other solvers
+    need none (maintain_every None)."""
     n = 3
     assert nac(n, "lu").maintain_every is None and nac(n, "ridge", maintain_every=5).maintain_every is None
-    nac(n, "lu").maintain()
     loss = nac(n, maintain_every=7)
-    assert loss.maintain_every == 7
+    assert loss.maintain_every == 7 and not hasattr(loss, "maintain")
     learner = Learner(loss.actor_network, loss, torch.optim.SGD(loss.online_parameters(), lr=0.01))
     runner = BatchedRunner(CartPoleEnv(), learner, runs=n, episodes=5, metrics="return")
-    calls = []
-
-    def callback(r):
-        if r.step_count % loss.maintain_every == 0:
-            loss.maintain()
-            calls.append(int(loss.lstdq.since_refactorise))
-
-    runner.run(until_step=30, callback=callback)
-    assert calls == [0] * 4 and int(loss.lstdq.since_refactorise) == 2
+    runner.run(until_step=30)
+    assert int(loss.lstdq.since_refactorise) == 30 % 7
 
     steps = [runner.last_step.clone() for _ in range(10)]
     fresh = nac(n, maintain_every=4)
@@ -257,7 +250,7 @@ def test_maintain_interface_and_forward_maintains_itself():
 def test_periodic_refactorisation_runs_inside_a_compiled_fused_step_every_maintain_every_transitions():
     """maintain_every = 12 with the runner fusing 16 compiled steps per call (12 divides no chunk boundary): the
     solve's branch rebuilds A^-1 after exactly every 12 transitions, so the counter reads 112 % 12 after 112
-    steps (the runner's own maintain() between chunks finds nothing due), and the learner follows an eager
+    steps, and the learner follows an eager
     one-step run whose only refactorisation is an explicit ``refactorise()`` every 12 steps: the same
     angle-test decisions, the gains to 1e-9."""
     env = CartPoleEnv(max_steps=200, dtype=torch.float64)
