@@ -1,5 +1,6 @@
 """NAC's critic solve: one LSTDQ step (Algorithm 10: accumulate, solve, gate) with the "lu" solve (a batched LU,
-O(D^3)) against "sherman_morrison" (the kept A^-1, O(D^2)), and the NAC cart-pole through ``BatchedRunner`` with each.
+O(D^3)) against "sherman_morrison" (the kept A^-1, O(D^2)) as batched torch ops (``kernel="torch"``) and as the fused
+C++ op (``kernel="fused"``), and the NAC cart-pole through ``BatchedRunner`` with each.
 
     python benchmarks/lstdq.py                       # the table below, benchmarks/results/lstdq.json
     python benchmarks/lstdq.py --runs 100 --dims 15  # one cell
@@ -34,7 +35,12 @@ from auv_torchrl.objectives import LSTDQ, NACLoss
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
 
 ROOT = Path(__file__).resolve().parents[1]
-SOLVERS = ("lu", "sherman_morrison")
+VARIANTS = {
+    "lu": {"solver": "lu"},
+    "sm_torch": {"solver": "sherman_morrison", "kernel": "torch"},
+    "sm_fused": {"solver": "sherman_morrison", "kernel": "fused"},
+}
+SOLVERS = tuple(VARIANTS)
 POOL = 64  # recorded transitions, cycled through while timing
 
 
@@ -78,7 +84,7 @@ def step_times(n: int, D: int, steps: int, repeats: int, warm: int) -> dict:
     n_critic = {15: 11, 6: 4}[D]
     data = transitions(n, D, warm + POOL)
     cores = {
-        s: {m: LSTDQ(n_critic, D - n_critic, (n,), gamma=0.95, solver=s) for m in ("eager", "compiled")}
+        s: {m: LSTDQ(n_critic, D - n_critic, (n,), gamma=0.95, **VARIANTS[s]) for m in ("eager", "compiled")}
         for s in SOLVERS
     }
     fns = {}
@@ -88,7 +94,7 @@ def step_times(n: int, D: int, steps: int, repeats: int, warm: int) -> dict:
                 core.step(*x)
             fns[s, m] = torch.compile(core.step, dynamic=False) if m == "compiled" else core.step
             fns[s, m](*data[warm])  # compile
-    before = {m: int(cores["sherman_morrison"][m].refactors.sum()) for m in ("eager", "compiled")}
+    before = {m: int(cores["sm_fused"][m].refactors.sum()) for m in ("eager", "compiled")}
     best = {key: math.inf for key in fns}
     pool = data[warm:]
     for _ in range(repeats):
@@ -97,7 +103,7 @@ def step_times(n: int, D: int, steps: int, repeats: int, warm: int) -> dict:
             for k in range(steps):
                 f(*pool[k % POOL])
             best[key] = min(best[key], (time.perf_counter() - t0) / steps * 1e6)
-    refactors = {m: int(cores["sherman_morrison"][m].refactors.sum()) - before[m] for m in before}
+    refactors = {m: int(cores["sm_fused"][m].refactors.sum()) - before[m] for m in before}
     return {
         "us_per_step": {s: {m: best[s, m] for m in ("eager", "compiled")} for s in SOLVERS},
         "sherman_morrison_refactored_run_steps": refactors,
@@ -126,7 +132,7 @@ def runner_rate(solver: str, n: int, steps: int, repeats: int) -> dict:
         gamma=0.995,
         beta=0.9,
         epsilon=math.pi / 180,
-        solver=solver,
+        **VARIANTS[solver],
         max_kl=1e-5,
         fisher_rate=1e-3,
         step_size=0.01,
@@ -170,16 +176,21 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     rows = []
-    print(f"{'D':>3s} {'N':>6s} {'mode':9s} {'lu us':>10s} {'SM us':>10s} {'speed-up':>9s} {'SM refactored':>14s}")
+    print(
+        f"{'D':>3s} {'N':>6s} {'mode':9s} {'lu us':>9s} {'SM torch':>9s} {'SM fused':>9s} {'fused/torch':>12s} "
+        f"{'SM refactored':>14s}"
+    )
     for D in args.dims:
         for n in args.runs:
             r = step_times(n, D, args.steps, args.repeats, args.warm)
             r.update(D=D, runs=n)
             rows.append(r)
             for m in ("eager", "compiled"):
-                lu, sm = r["us_per_step"]["lu"][m], r["us_per_step"]["sherman_morrison"][m]
+                lu, smt, smf = (r["us_per_step"][s][m] for s in SOLVERS)
                 frac = r["sherman_morrison_refactored_run_steps"][m] / r["timed_run_steps"]
-                print(f"{D:3d} {n:6d} {m:9s} {lu:10.0f} {sm:10.0f} {lu / sm:8.2f}x {frac:13.2%}", flush=True)
+                print(
+                    f"{D:3d} {n:6d} {m:9s} {lu:9.0f} {smt:9.0f} {smf:9.0f} {smt / smf:11.2f}x {frac:13.2%}", flush=True
+                )
     result = {
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,

@@ -44,6 +44,25 @@ inline void axpy(double* __restrict__ y, double a, const double* __restrict__ x,
   for (int64_t j = 0; j < D; ++j) y[j] += a * x[j];
 }
 
+typedef double v4 __attribute__((vector_size(32)));
+inline v4 ld(const double* p) {
+  v4 v;
+  __builtin_memcpy(&v, p, sizeof v);
+  return v;
+}
+
+// y = M x for a row-major M, D a multiple of 4: four-wide partial sums per row, then their sum
+template <int64_t D>
+inline void matvec_rows(double* __restrict__ y, const double* __restrict__ M, const double* __restrict__ x) {
+  v4 xv[D / 4];
+  for (int64_t k = 0; k < D / 4; ++k) xv[k] = ld(x + 4 * k);
+  for (int64_t i = 0; i < D; ++i) {
+    v4 acc = ld(M + i * D) * xv[0];
+    for (int64_t k = 1; k < D / 4; ++k) acc += ld(M + i * D + 4 * k) * xv[k];
+    y[i] = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+  }
+}
+
 // y = M x for M given as its transpose MT (rows of MT are columns of M): a sum of axpys, no horizontal reductions
 template <int64_t DD>
 inline void matvec_t(double* __restrict__ y, const double* __restrict__ MT, const double* __restrict__ x,
@@ -53,12 +72,21 @@ inline void matvec_t(double* __restrict__ y, const double* __restrict__ MT, cons
   for (int64_t j = 0; j < D; ++j) axpy<DD>(y, x[j], MT + j * D, D);
 }
 
+// y = M x with M row-major (D a multiple of 4) or, else, from its transpose MT
+template <int64_t DD>
+inline void matvec(double* __restrict__ y, const double* M, const double* MT, const double* __restrict__ x,
+                   int64_t D) {
+  if constexpr (DD > 0 && DD % 4 == 0) matvec_rows<DD>(y, M, x);
+  else matvec_t<DD>(y, MT, x, D);
+}
+
 template <int64_t DD>
 void runs(int64_t N, int64_t Drt, const double* pz, const double* pA, const double* pb, const double* pAi,
           const double* pph, const double* pd, const double* pr, const bool* pok, const bool* pst, double* qz,
           double* qA, double* qb, double* qAi, double* ptau, bool* qok, bool* pgood, double lmbda, double rtol,
           double drift) {
   const int64_t D = DD ? DD : Drt;
+  constexpr bool rows = DD > 0 && DD % 4 == 0;  // row-major products; else through the transposes AT, AiT
   std::vector<double> work(2 * D * D + 5 * D);
   double *AT = work.data(), *AiT = AT + D * D, *u = AiT + D * D, *v = u + D, *res = v + D, *delta = res + D;
   double* Az = delta + D;
@@ -74,14 +102,15 @@ void runs(int64_t N, int64_t Drt, const double* pz, const double* pA, const doub
       for (int64_t j = 0; j < D; ++j) {
         const double a = Ao[i * D + j] + zi * dn[j];
         An[i * D + j] = a;
-        AT[j * D + i] = a;
+        if constexpr (!rows) AT[j * D + i] = a;
       }
       bn[i] = bo[i] + zi * r;
     }
-    for (int64_t i = 0; i < D; ++i)
-      for (int64_t j = 0; j < D; ++j) AiT[j * D + i] = Aio[i * D + j];
+    if constexpr (!rows)
+      for (int64_t i = 0; i < D; ++i)
+        for (int64_t j = 0; j < D; ++j) AiT[j * D + i] = Aio[i * D + j];
     // Sherman-Morrison: u = A^-1 z, v = A^-T d, s = d . u, A^-1 <- A^-1 - u v^T / (1 + s)
-    matvec_t<DD>(u, AiT, zn, D);
+    matvec<DD>(u, Aio, AiT, zn, D);
     matvec_t<DD>(v, Aio, dn, D);
     double s = 0.0;
     for (int64_t i = 0; i < D; ++i) s += dn[i] * u[i];
@@ -93,16 +122,17 @@ void runs(int64_t N, int64_t Drt, const double* pz, const double* pA, const doub
 #pragma omp simd
       for (int64_t j = 0; j < D; ++j) Ai[i * D + j] = Aio[i * D + j] - u[i] * v[j];
     }
-    for (int64_t j = 0; j < D; ++j) {
+    if constexpr (!rows)
+      for (int64_t j = 0; j < D; ++j) {
 #pragma omp simd
-      for (int64_t i = 0; i < D; ++i) AiT[j * D + i] -= u[i] * v[j];  // the same numbers, transposed
-    }
+        for (int64_t i = 0; i < D; ++i) AiT[j * D + i] -= u[i] * v[j];  // the same numbers, transposed
+      }
     qok[n] = ok;
     // tau = A^-1 b, refined once: tau += A^-1 (b - A tau); good = ok, finite, |correction| <= drift |tau|
-    matvec_t<DD>(t, AiT, bn, D);
-    matvec_t<DD>(Az, AT, t, D);
+    matvec<DD>(t, Ai, AiT, bn, D);
+    matvec<DD>(Az, An, AT, t, D);
     for (int64_t i = 0; i < D; ++i) res[i] = bn[i] - Az[i];
-    matvec_t<DD>(delta, AiT, res, D);
+    matvec<DD>(delta, Ai, AiT, res, D);
     bool finite = true;
     double dn2 = 0.0, tn2 = 0.0;
     for (int64_t i = 0; i < D; ++i) {

@@ -44,8 +44,8 @@ def rel(a, b):
 
 def test_sherman_morrison_is_the_lu_solve_on_the_cartpole_over_a_million_transitions():
     """200 runs x 5000 steps of the cart-pole (cond(A) ~1e8): w from the kept A^-1 (refactorised every 1000
-    transitions, as the step's periodic refactorisation does) is the LU solve of the same A, b to 1e-8 relative at every check
-    once A is no worse conditioned than the issue's 1e8 regime, and both are the Lyapunov truth."""
+    transitions, as the step's own periodic refactorisation does) is the LU solve of the same A, b to 1e-8 relative
+    at every check once A is no worse conditioned than the issue's 1e8 regime, and both are the Lyapunov truth."""
     n, T, every = 200, 5000, 1000
     K = 0.5 * references.cartpole_lqr()[0]
     sm, lu = (LSTDQ(11, 5, (n,), gamma=0.95, beta=1.0, solver=s) for s in (SM, "lu"))
