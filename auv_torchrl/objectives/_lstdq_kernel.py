@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import shutil
 import warnings
 
 import torch
@@ -214,6 +215,7 @@ def _build() -> bool:
     try:
         from torch.utils import cpp_extension
 
+        _ninja_on_path()
         digest = hashlib.sha256((SOURCE + " ".join(CFLAGS)).encode()).hexdigest()[:12]
         name = f"{NAME}_{digest}"
         build = cpp_extension._get_build_directory(name, verbose=False)
@@ -235,6 +237,17 @@ def _build() -> bool:
         torch.library.register_fake("auv_torchrl::lstdq_sm_step", _fake)
         _FAKE.append(True)
     return True
+
+
+def _ninja_on_path() -> None:
+    """torch's build runs ``ninja`` from PATH: add the ``ninja`` package's (a dependency) where PATH has none (a
+    venv's python run without activating the venv)."""
+    if shutil.which("ninja") is None:
+        try:
+            import ninja
+        except ImportError:
+            return
+        os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
 
 
 _FAKE: list = []  # the fake impl, registered once per process
