@@ -28,7 +28,7 @@ the one step's subgraph K times (its kernels called from C++, so compile time do
 unrolls the K steps instead), so the per-call cost (Python, guards, the compiled wrapper) is paid once per K steps;
 the numbers are the one-step path's (eager: bit for bit). The loop's body changes no Python state: the env state
 and the bookkeeping tensors are written in place, without autograd. Everything the host does between calls (the
-run check, logging, checkpoints, ``loss.maintain()``) then happens at chunk boundaries.
+run check, logging, checkpoints) then happens at chunk boundaries.
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ class BatchedRunner:
             differently, so a compiled run r matches run r of another batch size only statistically.
         fuse: batched steps per call of the step function (one compiled graph of ``fuse`` steps; ``block``
             must be a multiple). The same numbers as ``fuse=1`` (eager: bit for bit; compiled: within
-            rounding); the host's periodic work of ``run`` (run check, log, checkpoint, ``maintain``) happens
+            rounding); the host's periodic work of ``run`` (run check, log, checkpoint) happens
             at the first chunk boundary at or past each multiple of its period, so at the same steps as
             ``fuse=1`` when ``fuse`` divides the period. A ``run(callback=...)`` needs ``fuse=1``.
         loop: compiled with ``fuse > 1``, run the steps as a ``while_loop`` over one step's graph (default: compile
@@ -168,10 +168,6 @@ class BatchedRunner:
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
-
-    A loss with ``maintain()`` and an integer ``maintain_every`` (e.g. a periodic refactorisation of a
-    Sherman-Morrison inverse) gets ``loss.maintain()`` called eagerly, outside the compiled step, after each
-    multiple of ``maintain_every`` batched steps (the first chunk boundary at or past it).
     """
 
     def __init__(
@@ -258,14 +254,6 @@ class BatchedRunner:
                 for L in self.learners
                 if L.loss is not None
             ]
-        self._maintained = []  # the losses with a periodic eager maintain() (maintain_every steps)
-        for L in self.learners:
-            every = getattr(L.loss, "maintain_every", None)
-            if every is None or not callable(getattr(L.loss, "maintain", None)):
-                continue
-            if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-                raise ValueError(f"loss.maintain_every: must be an int >= 1 or None, got {every!r}")
-            self._maintained.append(L.loss)
         self._run_steps = torch.compile(self._steps, dynamic=False) if compile else self._steps
 
     @property
@@ -515,7 +503,7 @@ class BatchedRunner:
         Whether runs remain is checked every ``check_every`` steps (idle runs neither learn
         nor record, so the extra steps change nothing). ``callback(runner)`` runs after every step (eager:
         ``runner.last_step`` is its TensorDict; it may change ``runner.state``, e.g. the altitude of 6.4.6); it
-        needs ``fuse=1``. With ``fuse=K`` the run check, log, checkpoint and ``maintain`` happen at the first
+        needs ``fuse=1``. With ``fuse=K`` the run check, log and checkpoint happen at the first
         chunk boundary at or past each multiple of their period, and ``until_step`` must be a multiple of K.
 
         ``logger``: any ``torchrl.record.loggers.Logger`` (``CSVLogger``, ``TensorboardLogger``, ...); at the
@@ -569,9 +557,6 @@ class BatchedRunner:
                     self._step()
                     if callback is not None:
                         callback(self)
-                    for loss in self._maintained:
-                        if self._passed(before, loss.maintain_every):
-                            loss.maintain()
                     if self._passed(before, check_every):
                         remaining = bool((self.ep_count < self.episodes).any())
                         bar.update(int(self.ep_count.sum()) - bar.n)

@@ -1,5 +1,5 @@
 """``BatchedRunner(fuse=K)``: K batched steps per call (one compiled graph) give the one-step path's numbers
-(eager bit for bit, compiled within rounding), resume bit for bit, and the periodic eager ``loss.maintain()``."""
+(eager bit for bit, compiled within rounding) and resume bit for bit."""
 
 import pytest
 import torch
@@ -98,74 +98,6 @@ def test_fused_arguments_are_checked():
         r.run(check_every=0)
 
 
-class Maintained(GPOMDPLoss):
-    """GPOMDP whose gradient is scaled by a buffer that ``maintain`` halves (a new tensor each time, as a
-    refactorised inverse would be): the step must read the new buffer, compiled or not, without recompiling."""
-
-    def __init__(self, actor, every):
-        super().__init__(actor, lmbda=0.9)
-        self.maintain_every = every
-        self.register_buffer("gain", torch.ones((), dtype=torch.float64))
-        self.calls, self.runner = [], None
-
-    def online_gradient(self, tensordict):
-        return [g * self.gain for g in super().online_gradient(tensordict)]
-
-    def maintain(self):
-        self.calls.append(self.runner.step_count)
-        self.gain = self.gain * 0.5
-
-
-def _maintained(fuse, every, compile=False, runs=3):
-    learner = gpomdp_learner(runs)
-    loss = Maintained(learner.actor, every)
-    r = BatchedRunner(
-        Walk(),
-        Learner(learner.actor, loss, torch.optim.SGD(learner.actor.parameters(), lr=0.05)),
-        runs=runs,
-        episodes=1000,
-        seed=5,
-        block=16,
-        compile=compile,
-        fuse=fuse,
-    )
-    loss.runner = r
-    return r, loss
-
-
-def test_maintain_runs_every_maintain_every_steps_at_chunk_boundaries():
-    r, loss = _maintained(1, 5)
-    r.run(until_step=40)
-    assert loss.calls == [5, 10, 15, 20, 25, 30, 35, 40]
-    # fuse 4: the first chunk boundary at or past each multiple of 6 (6 12 18 24 30 36)
-    r, loss = _maintained(4, 6)
-    r.run(until_step=40)
-    assert loss.calls == [8, 12, 20, 24, 32, 36]
-
-
-def test_maintain_acts_between_compiled_steps_as_between_eager_ones():
-    eager, eager_loss = _maintained(1, 8)
-    eager.run(until_step=64)
-    counters.clear()
-    compiled, compiled_loss = _maintained(4, 8, compile=True)
-    compiled.run(until_step=64)
-    assert counters["stats"]["unique_graphs"] == 1
-    assert compiled_loss.calls == eager_loss.calls == [8, 16, 24, 32, 40, 48, 56, 64]
-    assert float(compiled_loss.gain) == 0.5**8
-    K_eager, K_compiled = eager.learners[0].actor.policy.mean.K, compiled.learners[0].actor.policy.mean.K
-    torch.testing.assert_close(K_compiled, K_eager, rtol=1e-9, atol=1e-12)
-    plain, _ = _maintained(1, 10**6)  # never maintained: the halved gradients do change K
-    plain.run(until_step=64)
-    assert not torch.allclose(plain.learners[0].actor.policy.mean.K, K_eager, rtol=1e-6, atol=1e-9)
-
-
-def test_maintain_every_is_checked():
-    learner = gpomdp_learner(2)
-    loss = Maintained(learner.actor, 0)
-    with pytest.raises(ValueError, match="maintain_every"):
-        BatchedRunner(Walk(), Learner(learner.actor, loss, learner.optimizer), runs=2, episodes=3)
-
-
 def test_run_steps_with_the_runners_threads_and_restores_the_callers():
     seen = []
     r = BatchedRunner(Walk(), gpomdp_learner(2), runs=2, episodes=3, seed=5, block=16, threads=1)
@@ -197,13 +129,13 @@ def _nac_learner(runs):
     with torch.no_grad():
         policy.mean.K.fill_(0.3)
     actor = PolicyActor(policy)
-    # a wide angle test and a short refactorisation period: the actor moves and maintain() runs between chunks
+    # a wide angle test and a short refactorisation period: the actor moves and the step refactorises in its graph
     loss = NACLoss(actor, QuadraticFeatures(1), epsilon=1.5, maintain_every=8, max_kl=1e-2, step_size=0.05)
     return Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=0.05))
 
 
 def test_compiled_nac_loop_gives_the_compiled_one_step_numbers():
-    """NAC's Sherman-Morrison critic (its in-graph branch to a fresh inverse, the eager maintain() every 8 steps) run
+    """NAC's Sherman-Morrison critic (its in-graph branch to a fresh inverse, taken every 8 transitions) run
     as a compiled 8-step while_loop gives the compiled one-step graph's actor, critic and curves (the loop's body is
     that step). Against eager NAC the compiled runs part within a few episodes on this toy, at fuse=1 too: its exact w
     is 0 at the start (|w| ~ 1e-13), so the angle test decides on rounding noise; the reference here is the compiled
