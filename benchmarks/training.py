@@ -41,23 +41,31 @@ from pathlib import Path
 import torch
 from torch._dynamo.utils import counters
 
-from auv_torchrl.envs import references
 from auv_torchrl.envs.cartpole import CartPoleEnv
 from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
 from auv_torchrl.io import write_json
-from auv_torchrl.modules import ANN, LinearGaussian, PolicyActor, QuadraticFeatures, SoftmaxHead
-from auv_torchrl.objectives import GPOMDPLoss, NACLoss
+from auv_torchrl.modules import ANN, PolicyActor, SoftmaxHead
+from auv_torchrl.objectives import GPOMDPLoss
+from auv_torchrl.training.cli import select_preset
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
 from auv_torchrl.value import QLearning, QLearningActor, QLearningLoss
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+import cartpole  # noqa: E402  (recipes/ is a folder of scripts)
+
 CASES = ["gpomdp/mountain_car", "gpomdp/cartpole", "nac/cartpole", "qlearning/mountain_car"]
 CARTPOLE_EPISODES = 2000
 # batched steps of the cart-pole recipe's full preset per learner: 2000 episodes of up to 200 steps
 # (the last full runs took 400000 (GPOMDP) and 394304 (NAC): some run always balances to the cap)
 CARTPOLE_STEPS = CARTPOLE_EPISODES * 200
 # fused steps per compiled call that the recipes pass (recipes/cartpole.py, recipes/mountain_car.py)
-RECIPE_FUSE = {"gpomdp/mountain_car": 256, "gpomdp/cartpole": 256, "nac/cartpole": 256, "qlearning/mountain_car": 1}
+RECIPE_FUSE = {
+    "gpomdp/mountain_car": 256,
+    "gpomdp/cartpole": cartpole.FUSE,
+    "nac/cartpole": cartpole.FUSE,
+    "qlearning/mountain_car": 1,
+}
 QL_RUNS, QL_ENVS = 10, 1000  # recipes/mountain_car.py's QL: 10 runs, each with 1000 envs feeding its table
 
 
@@ -66,8 +74,9 @@ def _learner(actor, loss, alpha: float) -> Learner:
 
 
 def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1, loop: bool = True) -> BatchedRunner:
-    """The recipes' learners at their default (library) preset (recipes/mountain_car.py, recipes/cartpole.py)
-    at ``n`` runs (``envs`` per run: Q-learning only)."""
+    """The recipes' learners at their default (library) preset at ``n`` runs (``envs`` per run: Q-learning only):
+    the cart-pole's built by recipes/cartpole.py's own ``learners`` and ``runner_options``, mountain car's as
+    recipes/mountain_car.py builds them."""
     if case == "gpomdp/mountain_car":  # baseline -1, scaled inputs, alpha 0.01
         actor = PolicyActor(SoftmaxHead(ANN(2, 10, 3, batch_shape=(n,), streams=init_streams(n, 0))))
         return BatchedRunner(
@@ -95,37 +104,11 @@ def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1, loop
             fuse=fuse,
             loop=loop,
         )
+    # the cart-pole recipe's own learners and runner settings (recipes/cartpole.py, its default library preset)
+    args = select_preset(cartpole.Args(runs=n, episodes=CARTPOLE_EPISODES, compile=compile), cartpole.PRESETS)
     env = CartPoleEnv(max_steps=200)
-    actor = PolicyActor(LinearGaussian(4, 1, sigma2=0.1, batch_shape=(n,)))
-    k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
-    with torch.no_grad():  # the library preset's stabilising start law K = c K*, c ~ U(0.4, 2.0)
-        actor.policy.mean.K.copy_(k_lqr * (0.4 + 1.6 * init_streams(n, 0).uniform(1, 1)))
-    loss = (
-        GPOMDPLoss(actor, lmbda=0.9)
-        if case == "gpomdp/cartpole"
-        else NACLoss(  # the library preset: gamma 0.995, the KL trust region, the Sherman-Morrison solve
-            actor,
-            QuadraticFeatures(4),
-            lmbda=0.8,
-            gamma=0.995,
-            beta=0.9,
-            epsilon=math.pi / 180,
-            solver="sherman_morrison",
-            max_kl=1e-5,
-            fisher_rate=1e-3,
-            step_size=0.01,
-        )
-    )
-    return BatchedRunner(
-        env,
-        _learner(actor, loss, 0.01),
-        runs=n,
-        episodes=CARTPOLE_EPISODES,
-        metrics="return",
-        compile=compile,
-        fuse=fuse,
-        loop=loop,
-    )
+    learner = cartpole.learners(args, env)[case.split("/")[0]]
+    return BatchedRunner(env, learner, **cartpole.runner_options(args, fuse, loop))
 
 
 def throughput(

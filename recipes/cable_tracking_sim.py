@@ -109,6 +109,39 @@ FUSE = {"gpomdp_ann": 16, "gpomdp_barycentric": 1}
 learner steps one at a time, as in its recorded full run."""
 
 
+APPROXIMATORS = ("gpomdp_ann", "gpomdp_barycentric")
+
+
+def learner(args: Args, name: str) -> Learner:
+    """Approximator ``name``'s GPOMDP learner (Algorithm 4 as a TorchRL loss, SGD(alpha)): a Gaussian policy around
+    the 4-3-2 ANN or the two barycentric sub-policies (6.2.2, 6.2.3), at ``args``' settings."""
+    streams = init_streams(args.runs, args.seed)
+    if name == "gpomdp_ann":
+        mean = ANN(4, args.hidden, 2, batch_shape=(args.runs,), streams=streams)
+    elif name == "gpomdp_barycentric":
+        mean = barycentric_sub_policies(args.runs, args.divisions, args.init_bound, streams)
+    else:
+        raise ValueError(f"name: must be one of {APPROXIMATORS}, got {name!r}")
+    actor = PolicyActor(GaussianHead(mean, args.sigma2))  # reads "observation"
+    loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline, baseline_rate=args.baseline_rate or None)
+    return Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
+
+
+def make_runner(args: Args, name: str, env: CableTrackingEnv, fuse: int | None = None) -> BatchedRunner:
+    """The batched runner of approximator ``name``'s learner on ``env`` as the recipe steps it (``fuse``: default
+    ``FUSE[name]``)."""
+    return BatchedRunner(
+        env,
+        learner(args, name),
+        runs=args.runs,
+        episodes=args.episodes,
+        seed=args.seed,
+        metrics="return",
+        compile=args.compile,
+        fuse=FUSE[name] if fuse is None else fuse,
+    )
+
+
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
     """Both approximators' learning curves, the reference levels and what was run."""
     env = CableTrackingEnv(batch_size=(args.runs,), reward="discrete")
@@ -116,28 +149,9 @@ def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
         "proportional controller": mean_returns(proportional_action, args.reference_starts, args.seed)["reward"],
         "no action": mean_returns(zero_action, args.reference_starts, args.seed)["reward"],
     }
-    means = {
-        "gpomdp_ann": ANN(4, args.hidden, 2, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)),
-        "gpomdp_barycentric": barycentric_sub_policies(
-            args.runs, args.divisions, args.init_bound, init_streams(args.runs, args.seed)
-        ),
-    }
     results, walls, steps = {}, {}, {}
-    for name, mean in means.items():
-        # a Gaussian policy around the mean (reads "observation"), GPOMDP (Algorithm 4) as a TorchRL loss, SGD(alpha)
-        actor = PolicyActor(GaussianHead(mean, args.sigma2))
-        loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline, baseline_rate=args.baseline_rate or None)
-        learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
-        runner = BatchedRunner(
-            env,
-            learner,
-            runs=args.runs,
-            episodes=args.episodes,
-            seed=args.seed,
-            metrics="return",
-            compile=args.compile,
-            fuse=FUSE[name],
-        )
+    for name in APPROXIMATORS:
+        runner = make_runner(args, name, env)
         res = run_learner(runner, args, name)
         walls[name], steps[name] = runner.wall_s, res.steps  # stepping time, summed over resumed sessions
         results[name] = AlgoResult(

@@ -158,26 +158,25 @@ def initial_gain(args: Args, k_lqr: torch.Tensor) -> torch.Tensor:
 THESIS = {"gpomdp": (-3.0, 1e3), "nac": (-1.0, 8e2)}  # SPEC 6: final return, episodes to reach it
 
 
-def main(args: Args) -> dict:
-    args = select_preset(apply_preset(args, QUICK), PRESETS)
+FUSE = 256
+"""Batched steps per compiled call for both learners (``BatchedRunner(fuse=)``, a while_loop; NAC refactorises its
+inverse inside the graph, at any fuse)."""
+
+
+def learners(args: Args, env: CartPoleEnv) -> dict[str, Learner]:
+    """GPOMDP (Algorithm 4) and NAC with LSTD-Q(lambda) (Algorithm 10) on the linear Gaussian of 6.3.2 at ``args``'
+    settings (a preset already applied), each a TorchRL loss stepped by SGD(alpha), from the same initial K per
+    run (``initial_gain``)."""
     if args.nac_max_kl < 0:
         raise ValueError(f"nac_max_kl: must be >= 0 (0: off), got {args.nac_max_kl}")
-    out = Path(args.out)
-    env = CartPoleEnv(max_steps=200)
-    lqr = references.cartpole_lqr_return(args.reference_starts, args.seed).mean
-    # NAC discounts by gamma (6.3.3): the optimum of that discounted cost, scored on this metric
-    discounted = references.cartpole_lqr_return(args.reference_starts, args.seed, gamma=args.nac_gamma).mean
-    refs = {"LQR optimum": lqr, f"LQR for gamma {args.nac_gamma} (NAC's target)": discounted}
-
     k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
 
-    def actor():  # the linear Gaussian of 6.3.2, the same initial K per run for both algorithms
+    def actor():
         policy = LinearGaussian(4, 1, sigma2=args.sigma2, batch_shape=(args.runs,))
         with torch.no_grad():
             policy.mean.K.copy_(initial_gain(args, k_lqr))
         return PolicyActor(policy)
 
-    # GPOMDP (Algorithm 4) and NAC with LSTD-Q(lambda) (Algorithm 10), each a TorchRL loss stepped by SGD(alpha)
     gpomdp_actor, nac_actor = actor(), actor()
     trust_region = (  # the KL cap needs the optimizer's alpha: it bounds the KL of the step alpha w
         dict(max_kl=args.nac_max_kl, fisher_rate=args.nac_fisher_rate, step_size=args.nac_alpha)
@@ -202,19 +201,39 @@ def main(args: Args) -> dict:
             args.nac_alpha,
         ),
     }
+    return {
+        name: Learner(loss.actor_network, loss, torch.optim.SGD(loss.actor_network.parameters(), lr=alpha))
+        for name, (loss, alpha) in losses.items()
+    }
+
+
+def runner_options(args: Args, fuse: int = FUSE, loop: bool = True) -> dict:
+    """``BatchedRunner``'s keyword arguments (after the env and the learner) as the recipe steps each learner."""
+    return dict(
+        runs=args.runs,
+        episodes=args.episodes,
+        seed=args.seed,
+        metrics="return",
+        compile=args.compile,
+        fuse=fuse,
+        loop=loop,
+    )
+
+
+def main(args: Args) -> dict:
+    args = select_preset(apply_preset(args, QUICK), PRESETS)
+    out = Path(args.out)
+    env = CartPoleEnv(max_steps=200)
+    lqr = references.cartpole_lqr_return(args.reference_starts, args.seed).mean
+    # NAC discounts by gamma (6.3.3): the optimum of that discounted cost, scored on this metric
+    discounted = references.cartpole_lqr_return(args.reference_starts, args.seed, gamma=args.nac_gamma).mean
+    refs = {"LQR optimum": lqr, f"LQR for gamma {args.nac_gamma} (NAC's target)": discounted}
+
+    k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
     results, walls = {}, {}
-    for name, (loss, alpha) in losses.items():
-        learner = Learner(loss.actor_network, loss, torch.optim.SGD(loss.actor_network.parameters(), lr=alpha))
-        runner = BatchedRunner(
-            env,
-            learner,
-            runs=args.runs,
-            episodes=args.episodes,
-            seed=args.seed,
-            metrics="return",
-            compile=args.compile,
-            fuse=256,  # steps per compiled call (NAC refactorises its inverse inside the graph, at any fuse)
-        )
+    for name, learner in learners(args, env).items():
+        loss = learner.loss
+        runner = BatchedRunner(env, learner, **runner_options(args))
         res = run_learner(runner, args, name)
         walls[name] = (runner.wall_s, res.steps)
         K = loss.actor_network.policy.K.detach()[:, 0]

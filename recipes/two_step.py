@@ -281,23 +281,34 @@ STEP1_FUSE = {"nac": 8, "gpomdp": 1}
 fuse=1's node values bit for bit in a check, but its records ran fuse=1)."""
 
 
+STEP1_LEARNERS = {"nac": nac_learners, "gpomdp": gpomdp_learners}
+
+
+def step1_runner(args: Args, algo: str, env: CableTrackingEnv, fuse: int | None = None) -> BatchedRunner:
+    """Step 1's batched runner of ``algo``'s two sub-policy learners on ``env`` as the recipe steps them (``fuse``:
+    default ``STEP1_FUSE[algo]``)."""
+    if algo not in STEP1_LEARNERS:
+        raise ValueError(f"algo: must be one of {tuple(STEP1_LEARNERS)}, got {algo!r}")
+    return BatchedRunner(
+        env,
+        STEP1_LEARNERS[algo](args, args.runs, init_streams(args.runs, args.seed)),
+        runs=args.runs,
+        episodes=args.episodes,
+        seed=args.seed,
+        metrics=DOF_METRICS,
+        action_keys=ACTION_KEYS,
+        compile=args.compile,
+        fuse=STEP1_FUSE[algo] if fuse is None else fuse,
+    )
+
+
 def step1(args: Args, out: Path):
     """NAC and GPOMDP sub-policies in the simulator; returns the per-DoF curves and the NAC losses' states."""
     env = CableTrackingEnv(batch_size=(args.runs,), reward="continuous")
     curves, learners, walls = {}, {}, {}
-    for algo, make in (("nac", nac_learners), ("gpomdp", gpomdp_learners)):
-        learners[algo] = make(args, args.runs, init_streams(args.runs, args.seed))
-        runner = BatchedRunner(
-            env,
-            learners[algo],
-            runs=args.runs,
-            episodes=args.episodes,
-            seed=args.seed,
-            metrics=DOF_METRICS,
-            action_keys=ACTION_KEYS,
-            compile=args.compile,
-            fuse=STEP1_FUSE[algo],
-        )
+    for algo in STEP1_LEARNERS:
+        runner = step1_runner(args, algo, env)
+        learners[algo] = runner.learners
         res = run_learner(runner, args, f"step1_{algo}", label=f"step 1 {algo}")
         walls[algo] = runner.wall_s  # stepping time, summed over resumed sessions
         curves |= {f"{algo}_{d}": c.numpy() for d, c in res.metrics.items()}
