@@ -104,9 +104,9 @@ EVIDENCE = (
     "(experiments/issue10/cable_barycentric.py, README 6.2)"
 )
 THESIS = {"gpomdp_ann": (-12.0, 1e3), "gpomdp_barycentric": (-10.0, 1e3)}  # SPEC 6: final reward, episodes
-FUSE = {"gpomdp_ann": 16, "gpomdp_barycentric": 1}
-"""Batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop; the numbers are fuse=1's). The barycentric
-learner steps one at a time, as in its recorded full run."""
+FUSE = {"gpomdp_ann": 16, "gpomdp_barycentric": 16}
+"""Batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop over one step's graph): the compiled
+fuse=1 run's numbers (the barycentric learner's bit for bit, checked over several episode ends)."""
 
 
 APPROXIMATORS = ("gpomdp_ann", "gpomdp_barycentric")

@@ -275,10 +275,10 @@ def nac_gains(state: dict) -> np.ndarray:
     return state["actor_network.policy.mean.K"].detach().reshape(-1, 2).double().numpy()
 
 
-STEP1_FUSE = {"nac": 8, "gpomdp": 1}
-"""Step 1's batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop; fuse=1's numbers; NAC: 8 divides
-``maintain_every``). The barycentric GPOMDP steps one at a time, as in its recorded full run (a compiled fuse=16 gave
-fuse=1's node values bit for bit in a check, but its records ran fuse=1)."""
+STEP1_FUSE = {"nac": 8, "gpomdp": 16}
+"""Step 1's batched steps per compiled call (``BatchedRunner(fuse=)``, a while_loop over one step's graph): the compiled
+fuse=1 run's numbers (the barycentric GPOMDP's bit for bit, checked over several episode ends; NAC's within rounding,
+and 8 divides ``maintain_every``)."""
 
 
 STEP1_LEARNERS = {"nac": nac_learners, "gpomdp": gpomdp_learners}
