@@ -161,10 +161,10 @@ class BatchedRunner:
             rounding); the host's periodic work of ``run`` (run check, log, checkpoint) happens
             at the first chunk boundary at or past each multiple of its period, so at the same steps as
             ``fuse=1`` when ``fuse`` divides the period. A ``run(callback=...)`` needs ``fuse=1``.
-        loop: compiled with ``fuse > 1``, run the steps as a ``while_loop`` over one step's graph (default: compile
-            time flat in ``fuse``; the step runs without autograd, so a loss must not need a backward, e.g. an actor
-            with an analytic score); ``False`` unrolls them (compile time grows with ``fuse``). ``fuse=1`` compiles
-            the one step as before.
+        loop: compiled, the steps write the carried state in place, without autograd (a loss must not need a
+            backward, e.g. an actor with an analytic score): with ``fuse > 1`` a ``while_loop`` over one step's
+            graph (compile time flat in ``fuse``), with ``fuse=1`` the one step. ``False``: the compiled steps return
+            new state tensors, ``fuse > 1`` unrolled (compile time grows with ``fuse``).
         threads: torch's intra-op threads while ``run`` steps (restored after; compiled kernels are generated
             for it). 1 by default: a batched step's ops are too small to split, and more threads only add
             fork/join waits, which on a shared machine cost several times the step itself.
@@ -341,10 +341,10 @@ class BatchedRunner:
 
     def _own_state(self) -> None:
         """Before a compiled call: keep every carried tensor in the strides the graph was compiled for (other strides
-        would recompile it). The while_loop writes the runner's own tensors in place, so a tensor set from outside (a
-        checkpoint, ``runner.state = ...``) is copied once; a one-step (or unrolled) graph returns new tensors, kept
-        as they are when their strides are the first state's, copied into them otherwise (e.g. a callback's turn)."""
-        in_place = self.loop and self.fuse > 1
+        would recompile it). With ``loop`` the graph writes the runner's own tensors in place, so a tensor set from
+        outside (a checkpoint, ``runner.state = ...``, a callback's turn) is copied once; without, the graph returns
+        new tensors, kept as they are when their strides are the first state's, copied into them otherwise."""
+        in_place = self.loop
         for key, v in self.state.items():
             if v is self._owned.get(key):
                 continue
@@ -369,7 +369,11 @@ class BatchedRunner:
         ``loop``: one graph whose ``while_loop`` runs one step's subgraph ``steps`` times (compile time flat in
         ``steps``; the loop's counter is returned, else inductor drops the loop, whose effects are all in-place);
         otherwise the steps unrolled."""
-        if self.compiled and self.loop and u.shape[2] > 1:
+        if self.compiled and self.loop and u.shape[2] == 1:  # the state written in place, as the loop's body does
+            with torch.no_grad():
+                self._transition(u[:, :, 0].reshape(*self.batch, -1), in_place=True)
+            return None
+        if self.compiled and self.loop:
 
             def body(j):
                 self._transition(u.index_select(2, j.reshape(1)).reshape(*self.batch, -1), in_place=True)

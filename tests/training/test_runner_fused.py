@@ -228,3 +228,21 @@ def test_compiled_step_keeps_the_carried_state_in_its_strides_and_never_recompil
     assert torch.equal(rebound.learners[0].actor.policy.mean.K, plain.learners[0].actor.policy.mean.K)
     torch.testing.assert_close(rebound.curves, plain.curves, rtol=0, atol=0, equal_nan=True)
     assert all(torch.equal(rebound.state[k], plain.state[k]) for k in plain.state)
+
+
+@pytest.mark.parametrize("fuse", [1, 4])
+def test_compiled_loop_steps_write_the_carried_state_in_place(fuse):
+    """With ``loop`` (the default) a compiled call, one step or a while_loop of ``fuse``, writes the runner's own state
+    tensors (no new tensors, no copy back into the kept strides per call); ``loop=False`` returns new ones."""
+    r = _cartpole_runner(fuse)
+    r.run(until_step=fuse)
+    kept = dict(r.state)
+    before = {k: v.clone() for k, v in kept.items()}
+    r.run(until_step=5 * fuse)
+    assert all(r.state[k] is v for k, v in kept.items())
+    assert not all(torch.equal(v, before[k]) for k, v in kept.items())  # they were stepped
+    new = _cartpole_runner(1, loop=False)
+    new.run(until_step=1)
+    kept = dict(new.state)
+    new.run(until_step=2)
+    assert all(new.state[k] is not v for k, v in kept.items())
