@@ -160,34 +160,56 @@ def damping_cm(vel: torch.Tensor, c) -> torch.Tensor:
     return (c["lin"] + c["quad"] * vel.abs()) * vel
 
 
-def derivative_cm(vel: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, c, current_world=None):
-    """(v_dot, eta_dot) of eq. 4.1 and the kinematics for component-major [6, ...] blocks, ``c``
-    from ``constants``: v_dot = M^-1 (tau + G(eta) + tau_p - C(v) v - D(v_r) v_r)."""
-    vrows = vel.unbind(0)
-    trig = _trig(pose.unbind(0))
-    g = torch.stack(restoring_rows(trig, c), 0)
+def _rows(col: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The 6 rows of a ``constants`` column [6, ...] (each broadcasting against a state row)."""
+    return col.unbind(0)
+
+
+def derivative_rows(vel, pose, tau, c, current_world=None):
+    """(v_dot, eta_dot) of eq. 4.1 and the kinematics as rows (6 tensors of the batch shape each), ``c`` from
+    ``constants``: v_dot = M^-1 (tau + G(eta) + tau_p - C(v) v - D(v_r) v_r). Elementwise over the batch, with no
+    [6, ...] block in between: a compiled integrator keeps every stage's rows in registers (one loop over the
+    vehicles); the same operations, in the same order, as ``derivative_cm``."""
+    vel, tau = list(vel), list(tau)
+    trig = _trig(pose)
+    g = restoring_rows(trig, c)
     if current_world is None:
-        rel, cor = vel, torch.stack(coriolis_rows(vrows, c), 0)
+        rel, cor = vel, coriolis_rows(vel, c)
     else:
         vc = _world_to_body(current_world.unbind(-1), trig)
-        rrows = [vrows[0] - vc[0], vrows[1] - vc[1], vrows[2] - vc[2], *vrows[3:]]
-        rel = torch.stack(rrows, 0)
-        cor = coriolis_rows(vrows, c, rrows)
+        rel = [vel[0] - vc[0], vel[1] - vc[1], vel[2] - vc[2], *vel[3:]]
+        cor = coriolis_rows(vel, c, rel)
         # M_A acts on v_r_dot = v_dot + omega x vc (vc is constant in the world frame)
-        pr, q, r = vrows[3:]
+        pr, q, r = vel[3:]
         xa, ya, za = c["added"][:3]
         cor[0] = cor[0] + xa * (q * vc[2] - r * vc[1])
         cor[1] = cor[1] + ya * (r * vc[0] - pr * vc[2])
         cor[2] = cor[2] + za * (pr * vc[1] - q * vc[0])
-        cor = torch.stack(cor, 0)
-    force = (tau + g).add_(c["tau_p"]).sub_(cor).sub_(damping_cm(rel, c))  # in place: fresh temporaries
-    return force.mul_(c["inv_mass"]), torch.stack(kinematics_rows(vrows, trig), 0)
+    lin, quad, tau_p, inv_mass = (_rows(c[k]) for k in ("lin", "quad", "tau_p", "inv_mass"))
+    vdot = [
+        ((tau[i] + g[i]) + tau_p[i] - cor[i] - (lin[i] + quad[i] * rel[i].abs()) * rel[i]) * inv_mass[i]
+        for i in range(6)
+    ]
+    return vdot, kinematics_rows(vel, trig)
+
+
+def derivative_cm(vel: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, c, current_world=None):
+    """(v_dot, eta_dot) of eq. 4.1 and the kinematics for component-major [6, ...] blocks, ``c``
+    from ``constants`` (``derivative_rows`` on their rows)."""
+    vdot, etadot = derivative_rows(vel.unbind(0), pose.unbind(0), tau.unbind(0), c, current_world)
+    return torch.stack(torch.broadcast_tensors(*vdot), 0), torch.stack(torch.broadcast_tensors(*etadot), 0)
 
 
 def state_derivative(y: torch.Tensor, tau: torch.Tensor, c, current_world=None) -> torch.Tensor:
     """y_dot for the component-major state y = (v, eta) [12, ...] under forces tau [6, ...]."""
     vdot, etadot = derivative_cm(y[:6], y[6:], tau, c, current_world)
     return torch.cat([vdot, etadot], 0)
+
+
+def state_derivative_rows(y, tau, c, current_world=None) -> list[torch.Tensor]:
+    """y_dot as 12 rows for the state y = (v, eta) as 12 rows under forces tau as 6 rows (``derivative_rows``)."""
+    vdot, etadot = derivative_rows(y[:6], y[6:], tau, c, current_world)
+    return [*vdot, *etadot]
 
 
 def coriolis_force(velocity: torch.Tensor, p, relative: torch.Tensor | None = None) -> torch.Tensor:

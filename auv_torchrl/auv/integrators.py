@@ -18,6 +18,24 @@ def rk4_step(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, dt_s: f
     return torch.add(y, torch.add(torch.add(k1, k4), torch.add(k2, k3), alpha=2.0), alpha=dt_s / 6.0)
 
 
+def rk4_step_rows(f: Callable[[list], list], y: list, dt_s: float) -> list[torch.Tensor]:
+    """``rk4_step`` on a state held as rows (a list of tensors, ``f`` mapping rows to rows): the same operations
+    per row, so the same numbers; no stage is stacked into one tensor, so a compiled step fuses all four stages
+    into one loop over the batch."""
+
+    def shift(k, alpha):
+        return [torch.add(a, b, alpha=alpha) for a, b in zip(y, k)]
+
+    k1 = f(y)
+    k2 = f(shift(k1, 0.5 * dt_s))
+    k3 = f(shift(k2, 0.5 * dt_s))
+    k4 = f(shift(k3, dt_s))
+    return [
+        torch.add(a, torch.add(torch.add(b1, b4), torch.add(b2, b3), alpha=2.0), alpha=dt_s / 6.0)
+        for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4)
+    ]
+
+
 def substeps(dt_s: float, max_dt_s: float) -> int:
     """How many equal RK4 steps of at most ``max_dt_s`` cover a control period ``dt_s``."""
     if not dt_s > 0:

@@ -23,7 +23,7 @@ from torch import nn
 from ..checks import check_count, check_finite, check_positive
 from . import dynamics
 from .controller import VelocityPID
-from .integrators import rk4_step, substeps
+from .integrators import rk4_step_rows, substeps
 from .params import VehicleParams
 from .thrusters import Thrusters
 
@@ -45,9 +45,10 @@ def integrate_cm(
     under body forces tau [6, ...] held constant (zero-order hold); ``c`` is
     ``dynamics.constants(params, y.dim() - 1)``."""
     h = dt_s / n_sub
+    rows, tau_rows = list(y.unbind(0)), tau.unbind(0)  # rows: the stages fuse (``rk4_step_rows``)
     for _ in range(n_sub):
-        y = rk4_step(lambda y_: dynamics.state_derivative(y_, tau, c, current_world), y, h)
-    return y
+        rows = rk4_step_rows(lambda y_: dynamics.state_derivative_rows(y_, tau_rows, c, current_world), rows, h)
+    return torch.stack(torch.broadcast_tensors(*rows), 0)
 
 
 def rollout_body_forces(
