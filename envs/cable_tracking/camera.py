@@ -90,12 +90,19 @@ class PinholeCamera:
         self, points_m: torch.Tensor, xy_m: torch.Tensor, yaw: torch.Tensor, altitude_m: torch.Tensor
     ) -> torch.Tensor:
         """Seabed points ``[*B, K, 2]`` (or ``[K, 2]``) to normalised image coordinates ``[*B, K, 2]``."""
-        rel = points_m - xy_m.unsqueeze(-2)
+        return torch.stack(self._to_image_rows(points_m, xy_m[..., 0], xy_m[..., 1], yaw, altitude_m), dim=-1)
+
+    @staticmethod
+    def _to_image_rows(points_m, x_m, y_m, yaw, altitude_m) -> tuple[torch.Tensor, torch.Tensor]:
+        """``to_image`` as its two coordinates ``[*B, K]`` each, for vehicles at (``x_m``, ``y_m``) ``[*B]``: no
+        ``[..., 2]`` pair in between, so that compiled, every op runs over the vehicles (vectorised)."""
+        rel_x = points_m[..., 0] - x_m.unsqueeze(-1)
+        rel_y = points_m[..., 1] - y_m.unsqueeze(-1)
         c, s = yaw.cos().unsqueeze(-1), yaw.sin().unsqueeze(-1)
-        x_b = c * rel[..., 0] + s * rel[..., 1]
-        y_b = -s * rel[..., 0] + c * rel[..., 1]
+        x_b = c * rel_x + s * rel_y
+        y_b = -s * rel_x + c * rel_y
         h = altitude_m.unsqueeze(-1)
-        return torch.stack([y_b / h, -x_b / h], dim=-1)
+        return y_b / h, -x_b / h
 
     def view(
         self,
@@ -119,47 +126,54 @@ class PinholeCamera:
         altitude_m: torch.Tensor,
         thickness_m: float = 0.0,
     ) -> CableView:
-        """``view`` without the input check (the env's step path: altitudes already positive)."""
+        """``view`` without the input check (the env's step path: altitudes already positive). Written per image
+        coordinate (``[*B, S]`` tensors, no ``[..., 2]`` pairs): compiled, every op runs over the vehicles."""
         seg = segments_m.to(xy_m.dtype)
-        p0 = self.to_image(seg[:, 0], xy_m, yaw, altitude_m)  # [*B, S, 2]
-        d = self.to_image(seg[:, 1], xy_m, yaw, altitude_m) - p0
-        margin = (thickness_m / (2 * altitude_m)).unsqueeze(-1).unsqueeze(-1)
-        bound = torch.tensor([self.half_width, self.half_height], dtype=p0.dtype, device=p0.device) - margin
+        x, y = xy_m[..., 0], xy_m[..., 1]
+        p0 = self._to_image_rows(seg[:, 0], x, y, yaw, altitude_m)  # 2 x [*B, S]
+        p1 = self._to_image_rows(seg[:, 1], x, y, yaw, altitude_m)
+        d = [b - a for a, b in zip(p0, p1)]
+        margin = (thickness_m / (2 * altitude_m)).unsqueeze(-1)
+        bound = [self.half_width - margin, self.half_height - margin]
         # Liang-Barsky: the parameter interval of each segment inside the (shrunk) image, per axis
-        moving = d.abs() > 0
-        safe_d = torch.where(moving, d, torch.ones_like(d))
-        ta, tb = (-bound - p0) / safe_d, (bound - p0) / safe_d
-        inside = p0.abs() <= bound
-        big = torch.full_like(ta, math.inf)
-        t_in = torch.where(moving, torch.minimum(ta, tb), torch.where(inside, -big, big))
-        t_out = torch.where(moving, torch.maximum(ta, tb), torch.where(inside, big, -big))
-        t0 = t_in.amax(-1).clamp_min(0.0)
-        t1 = t_out.amin(-1).clamp_max(1.0)
+        t_in, t_out = [], []
+        for p0_k, d_k, bound_k in zip(p0, d, bound):
+            moving = d_k.abs() > 0
+            safe_d = torch.where(moving, d_k, torch.ones_like(d_k))
+            ta, tb = (-bound_k - p0_k) / safe_d, (bound_k - p0_k) / safe_d
+            inside = p0_k.abs() <= bound_k
+            big = torch.full_like(ta, math.inf)
+            t_in.append(torch.where(moving, torch.minimum(ta, tb), torch.where(inside, -big, big)))
+            t_out.append(torch.where(moving, torch.maximum(ta, tb), torch.where(inside, big, -big)))
+        t0 = torch.maximum(*t_in).clamp_min(0.0)  # [*B, S]
+        t1 = torch.minimum(*t_out).clamp_max(1.0)
         seen = t1 > t0
-        t0 = torch.where(seen, t0, torch.zeros_like(t0)).unsqueeze(-1)
-        t1 = torch.where(seen, t1, torch.zeros_like(t1)).unsqueeze(-1)
-        q0, q1 = p0 + t0 * d, p0 + t1 * d
-        w = ((t1 - t0) * d.norm(dim=-1, keepdim=True)).squeeze(-1)  # visible length per segment
+        t0 = torch.where(seen, t0, torch.zeros_like(t0))
+        t1 = torch.where(seen, t1, torch.zeros_like(t1))
+        q0 = [a + t0 * d_k for a, d_k in zip(p0, d)]
+        q1 = [a + t1 * d_k for a, d_k in zip(p0, d)]
+        # visible length per segment (eager's norm kernel, not sqrt(dx^2 + dy^2): its rounding, bit for bit)
+        w = (t1 - t0) * torch.stack(d, -1).norm(dim=-1)
         length = w.sum(-1)
         visible = length >= max(self.min_visible, 1e-9)
         # moments of a uniform density along each clipped segment: E[p] = (q0 + q1) / 2,
         # E[p p^T] = (q0 q0^T + q1 q1^T) / 3 + (q0 q1^T + q1 q0^T) / 6
-        lsafe = torch.where(visible, length, torch.ones_like(length)).unsqueeze(-1)
-        c = (w.unsqueeze(-1) * (q0 + q1) / 2).sum(-2) / lsafe  # [*B, 2]
+        lsafe = torch.where(visible, length, torch.ones_like(length))
+        # (the centre's sum over the segments as a [*B, S, 2] reduction: eager's summation order, bit for bit)
+        c = torch.stack([w * (a + b) / 2 for a, b in zip(q0, q1)], -1).sum(-2) / lsafe.unsqueeze(-1)
+        cx, cy = c[..., 0], c[..., 1]
 
         def second(i, j):
-            m = (q0[..., i] * q0[..., j] + q1[..., i] * q1[..., j]) / 3 + (
-                q0[..., i] * q1[..., j] + q1[..., i] * q0[..., j]
-            ) / 6
-            return (w * m).sum(-1) / lsafe.squeeze(-1) - c[..., i] * c[..., j]
+            m = (q0[i] * q0[j] + q1[i] * q1[j]) / 3 + (q0[i] * q1[j] + q1[i] * q0[j]) / 6
+            return (w * m).sum(-1) / lsafe - c[..., i] * c[..., j]
 
         sxx, syy, sxy = second(0, 0), second(1, 1), second(0, 1)
         # the line's direction is the major axis of the covariance; its normal's angle Theta
         # is the direction's angle to the y axis: 2 Theta = atan2(-2 sxy, syy - sxx)
         theta = 0.5 * torch.atan2(-2 * sxy, syy - sxx)
         cth, sth = theta.cos(), theta.sin()
-        rho = c[..., 0] * cth + c[..., 1] * sth
-        x_u, y_u, x_l, y_l = self.border_points(c, cth, sth)
+        rho = cx * cth + cy * sth
+        x_u, y_u, x_l, y_l = self._border_points_rows(cx, cy, cth, sth)
         zero = torch.zeros_like(rho)
         out = [
             torch.where(visible, v, zero) for v in (rho, theta, x_u, y_u, x_l, y_l, (x_u + x_l) / 2, (y_u + y_l) / 2)
@@ -171,17 +185,21 @@ class PinholeCamera:
 
         Returns (X_u, Y_u, X_L, Y_L): the upper (smaller y, ahead) and lower points.
         """
+        return self._border_points_rows(c[..., 0], c[..., 1], cth, sth)
+
+    def _border_points_rows(self, cx, cy, cth, sth):
+        """``border_points`` for the line through (``cx``, ``cy``)."""
         dx, dy = -sth, cth  # direction along the line; dy >= 0 as |Theta| <= pi/2
         big = torch.full_like(dx, math.inf)
         W, H = self.half_width, self.half_height
         ok_y = dy.abs() > 1e-12
         sy = torch.where(ok_y, dy, torch.ones_like(dy))
-        lo_y = torch.where(ok_y, (-H - c[..., 1]) / sy, -big)
-        hi_y = torch.where(ok_y, (H - c[..., 1]) / sy, big)
+        lo_y = torch.where(ok_y, (-H - cy) / sy, -big)
+        hi_y = torch.where(ok_y, (H - cy) / sy, big)
         ok_x = dx.abs() > 1e-12
         sx = torch.where(ok_x, dx, torch.ones_like(dx))
-        a, b = (-W - c[..., 0]) / sx, (W - c[..., 0]) / sx
+        a, b = (-W - cx) / sx, (W - cx) / sx
         lo_x = torch.where(ok_x, torch.minimum(a, b), -big)
         hi_x = torch.where(ok_x, torch.maximum(a, b), big)
         s_lo, s_hi = torch.maximum(lo_x, lo_y), torch.minimum(hi_x, hi_y)
-        return c[..., 0] + s_lo * dx, c[..., 1] + s_lo * dy, c[..., 0] + s_hi * dx, c[..., 1] + s_hi * dy
+        return cx + s_lo * dx, cy + s_lo * dy, cx + s_hi * dx, cy + s_hi * dy

@@ -100,7 +100,7 @@ from auv_torchrl.auv.params import VehicleParams
 from auv_torchrl.auv.vehicle import AUV, STATE_KEYS
 from auv_torchrl.random import BatchedStreams
 
-from .._base import auto_reset, done_specs, not_done
+from .._base import _stack_columns, auto_reset, done_specs, not_done
 from .._checks import check_continuous, check_shape
 from .camera import THESIS_X_G_BOUND, PinholeCamera
 from .layouts import CableLayout, make_layout
@@ -215,8 +215,9 @@ def observe(
         bounds = torch.tensor(OBS_BOUNDS, dtype=reported.dtype, device=reported.device)
     d_theta = wrap_half_pi(reported[..., 0] - previous[..., 0])
     d_x_g = reported[..., 1] - previous[..., 1]
-    obs = torch.stack([reported[..., 0], d_theta / elapsed_s, reported[..., 1], d_x_g / elapsed_s], -1)
-    return torch.maximum(torch.minimum(obs, bounds), -bounds)
+    obs = [reported[..., 0], d_theta / elapsed_s, reported[..., 1], d_x_g / elapsed_s]
+    # clipped per column, stacked column-major (each column's batch contiguous: compiled, vectorised stores)
+    return _stack_columns([torch.maximum(torch.minimum(o, b), -b) for o, b in zip(obs, bounds.unbind(-1))])
 
 
 class CableTrackingEnv(EnvBase):
@@ -449,7 +450,7 @@ class CableTrackingEnv(EnvBase):
         """True (Theta, x_g, visible) ``[..., 3]`` of vehicles at ``pose`` ``[..., 6]``."""
         altitude = (SEABED_DEPTH_M - pose[..., 2]).clamp_min(1e-3)
         v = self.camera.project(self._segments, pose[..., :2], pose[..., 5], altitude, self.layout.thickness_m)
-        return torch.stack([v.theta, v.x_g, v.visible.to(pose.dtype)], -1)
+        return _stack_columns([v.theta, v.x_g, v.visible.to(pose.dtype)])  # column-major: vectorised stores
 
     def _perturb(self, meas: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         """Noise and dropped frames of the reality gap on true measurements ``[*batch_size, 3]``."""
@@ -616,8 +617,9 @@ class CableTrackingEnv(EnvBase):
         )
         surge = self.in_zone(obs).to(dtype) * self.surge_mps
         zeros = torch.zeros_like(surge)
-        setpoints = torch.stack(
-            [surge, a[..., 0] * self.sway_max_mps, heave, zeros, zeros, a[..., 1] * self.yaw_max_radps], -1
+        # column-major, the AUV's component-major layout (no transposing copy in ``AUV.step``)
+        setpoints = _stack_columns(
+            [surge, a[..., 0] * self.sway_max_mps, heave, zeros, zeros, a[..., 1] * self.yaw_max_radps]
         )
         vehicle = self.auv.step(vehicle, setpoints, self.dt_s)
 
