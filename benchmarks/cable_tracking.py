@@ -17,6 +17,9 @@ fastest measured runner rate of each approximator, plus the measured compile war
 tables, writes ``cable_tracking.json``.
 
     python benchmarks/cable_tracking.py --compile --out benchmarks/results
+
+``--kernel 100 1000`` also times the compiled transition alone as the runner compiles it (C++ wrapper, the
+runner's event-major state) and its C++ kernels; ``--sizes --env-only --kernel 100 1000`` only that.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ from throughput import (  # benchmarks/throughput.py: interleaved best-of timing
     _rate,
     torchrl_stepper,
 )
+
+from tensordict import TensorDict
 
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv, RealityGap
 from auv_torchrl.envs.cable_tracking.env import START_UNIFORMS
@@ -77,6 +82,44 @@ def raw_path(n: int, gap: bool, compiled: bool = False):
 
 SIM_6_2_STEPS = 2000 * 150  # batched steps per approximator at most (2000 episodes of at most 150 steps)
 RUNNER_MODES = ("eager", "compiled", "compiled_cpp_wrapper")
+
+
+def _event_major(v: torch.Tensor) -> torch.Tensor:
+    """A copy of ``v`` ``[N, *event]`` in the runner's compiled layout (``BatchedRunner._owned_copy``)."""
+    order = [*range(1, v.dim()), 0]
+    out = torch.empty([v.shape[i] for i in order], dtype=v.dtype, device=v.device)
+    return out.permute([order.index(i) for i in range(v.dim())]).copy_(v)
+
+
+def kernel_row(n: int, seconds: float) -> dict:
+    """The env transition at N = ``n`` compiled as the runner's step compiles it (fullgraph, inductor's C++
+    wrapper, the state in the runner's event-major layout): microseconds per call (dynamo's frame and the
+    TensorDict wrapper included) and of its C++ kernels alone (the part the runner's while_loop pays per step;
+    profiled with inductor's kernel annotations)."""
+    from torch.profiler import profile
+
+    torch._dynamo.reset()
+    env = CableTrackingEnv(batch_size=(n,), seed=0, reward="discrete")
+    keys = env.state_keys
+    td = env.start_states(torch.rand(n, START_UNIFORMS, generator=torch.Generator().manual_seed(0)))
+    action = torch.rand(n, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    args = (_event_major(action), *[_event_major(td.get(k)) for k in keys])
+
+    def step(a, *state):
+        return tuple(env.transition(TensorDict(dict(zip(keys, state)), batch_size=(n,)).set("action", a)).values())
+
+    fn = torch.compile(step, dynamic=False, fullgraph=True)
+    with torch._inductor.config.patch(cpp_wrapper=True, **{"cpp.enable_kernel_profile": True}):
+        fn(*args)
+    rate = _rate(lambda: fn(*args), 1, seconds)
+    calls = 200
+    with profile() as prof:
+        for _ in range(calls):
+            fn(*args)
+    kernels = sum(
+        e.self_cpu_time_total for e in prof.key_averages() if "cpp_fused" in e.key or e.key.endswith("mm_out")
+    )
+    return {"N": n, "us_per_call": 1e6 / rate, "kernel_us": kernels / calls}
 
 
 def recipe_parts(mean: str, runs: int):
@@ -154,6 +197,13 @@ def main() -> None:
         help="also time the torch.compile'd raw path and runner step (~1 min warm-up each)",
     )
     parser.add_argument("--runner-runs", type=int, default=100, help="runs N of the runner-step rows (6.2: 100)")
+    parser.add_argument(
+        "--kernel",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also time the compiled env transition alone (as the runner compiles it) at these N",
+    )
     parser.add_argument("--env-only", action="store_true", help="no runner rows and no learner pieces (env rows only)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -190,6 +240,11 @@ def main() -> None:
             f"{r['raw_steps_per_s']:>18.4g}{r['raw_batched_steps_per_s']:>22.4g}"
             f"{format(r['compiled_steps_per_s'], '.4g') if r['compiled_steps_per_s'] else '-':>22}"
         )
+    kernel_rows = [kernel_row(n, args.seconds) for n in args.kernel]
+    if kernel_rows:
+        print(f"\n{'compiled transition, N':<24}{'us / call':>12}{'C++ kernels us':>16}")
+        for r in kernel_rows:
+            print(f"{r['N']:<24}{r['us_per_call']:>12.1f}{r['kernel_us']:>16.1f}")
     modes = RUNNER_MODES if args.compile else RUNNER_MODES[:1]
     warmups, runner_rows = {}, []
     for mean in () if args.env_only else ("ann", "barycentric"):
@@ -269,6 +324,7 @@ def main() -> None:
             "rows": rows,
             "runner_rows": runner_rows,
             "piece_rows": piece_rows,
+            "kernel_rows": kernel_rows,
             "sim_6_2_env_only_lower_bound_s": estimate,
             "sim_6_2_expected_s": expected,
         },
