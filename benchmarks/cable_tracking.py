@@ -31,13 +31,12 @@ from pathlib import Path
 
 import torch
 import torch._inductor.config  # the cpp_wrapper option of the runner rows
+from tensordict import TensorDict
 from throughput import (  # benchmarks/throughput.py: interleaved best-of timing, TorchRL stepping
     _best,
     _rate,
     torchrl_stepper,
 )
-
-from tensordict import TensorDict
 
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv, RealityGap
 from auv_torchrl.envs.cable_tracking.env import START_UNIFORMS

@@ -161,3 +161,24 @@ def test_acceleration_at_rest_is_force_over_total_mass():
     tau_p = torch.tensor([0.326, -0.033, 0.0, 0.0, 0.0, -0.013], dtype=F64)
     torch.testing.assert_close(acc[0, [0, 1, 2, 5]], ((tau[0] + tau_p) / total)[[0, 1, 2, 5]])
     assert acc[0, 3:5].abs().max() < 1e-15
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_row_form_rk4_is_the_block_form_bit_for_bit(dtype):
+    """The step path's RK4 over rows (``rk4_step_rows`` of ``state_derivative_rows``) does, per element, the
+    operations of the block integrator (``rk4_step`` of ``state_derivative`` on a [12, N] tensor): the same
+    numbers exactly, with per-vehicle parameters and a current."""
+    from auv_torchrl.auv.integrators import rk4_step, rk4_step_rows
+
+    g = torch.Generator().manual_seed(3)
+    n = 37
+    base = VehicleParams.ictineu(dtype=dtype)
+    params = base.replace(linear_damping=base.linear_damping * (1 + 0.2 * torch.rand(n, 6, generator=g, dtype=dtype)))
+    c = dynamics.constants(params.as_dict(), 1)
+    y = torch.randn(12, n, generator=g, dtype=dtype) * 0.3
+    tau = torch.randn(6, n, generator=g, dtype=dtype) * 5
+    current = torch.randn(n, 3, generator=g, dtype=dtype) * 0.1
+    block = rk4_step(lambda y_: dynamics.state_derivative(y_, tau, c, current), y, 0.1)
+    rows = rk4_step_rows(lambda y_: dynamics.state_derivative_rows(y_, tau.unbind(0), c, current), list(y), 0.1)
+    assert torch.equal(torch.stack(rows, 0), block)
+    assert not torch.equal(block, y)  # the step moved the state
