@@ -42,17 +42,15 @@ import torch
 from torch._dynamo.utils import counters
 
 from auv_torchrl.envs.cartpole import CartPoleEnv
-from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
+from auv_torchrl.envs.mountain_car import MountainCarEnv
 from auv_torchrl.io import write_json
-from auv_torchrl.modules import ANN, PolicyActor, SoftmaxHead
-from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.training.cli import select_preset
-from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
-from auv_torchrl.value import QLearning, QLearningActor, QLearningLoss
+from auv_torchrl.training.runner import BatchedRunner
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 import cartpole  # noqa: E402  (recipes/ is a folder of scripts)
+import mountain_car  # noqa: E402
 
 CASES = ["gpomdp/mountain_car", "gpomdp/cartpole", "nac/cartpole", "qlearning/mountain_car"]
 CARTPOLE_EPISODES = 2000
@@ -61,49 +59,26 @@ CARTPOLE_EPISODES = 2000
 CARTPOLE_STEPS = CARTPOLE_EPISODES * 200
 # fused steps per compiled call that the recipes pass (recipes/cartpole.py, recipes/mountain_car.py)
 RECIPE_FUSE = {
-    "gpomdp/mountain_car": 256,
+    "gpomdp/mountain_car": mountain_car.GPOMDP_FUSE,
     "gpomdp/cartpole": cartpole.FUSE,
     "nac/cartpole": cartpole.FUSE,
-    "qlearning/mountain_car": 1,
+    "qlearning/mountain_car": mountain_car.QL_FUSE,
 }
-QL_RUNS, QL_ENVS = 10, 1000  # recipes/mountain_car.py's QL: 10 runs, each with 1000 envs feeding its table
-
-
-def _learner(actor, loss, alpha: float) -> Learner:
-    return Learner(actor, loss, torch.optim.SGD(loss.online_parameters(), lr=alpha))
+QL_RUNS, QL_ENVS = mountain_car.Args.ql_runs, mountain_car.Args.ql_envs  # the recipe QL's runs, envs feeding each table
 
 
 def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1, loop: bool = True) -> BatchedRunner:
     """The recipes' learners at their default (library) preset at ``n`` runs (``envs`` per run: Q-learning only):
-    the cart-pole's built by recipes/cartpole.py's own ``learners`` and ``runner_options``, mountain car's as
-    recipes/mountain_car.py builds them."""
-    if case == "gpomdp/mountain_car":  # baseline -1, scaled inputs, alpha 0.01
-        actor = PolicyActor(SoftmaxHead(ANN(2, 10, 3, batch_shape=(n,), streams=init_streams(n, 0))))
-        return BatchedRunner(
-            MountainCarEnv(max_steps=200, observation="scaled"),
-            _learner(actor, GPOMDPLoss(actor, lmbda=0.98, baseline=-1.0), 0.01),
-            runs=n,
-            episodes=50_000,
-            metrics="steps",
-            compile=compile,
-            fuse=fuse,
-            loop=loop,
-        )
-    if case == "qlearning/mountain_car":
-        ql = QLearning((180, 150), (P_MIN, V_MIN), (P_MAX, V_MAX), 3, 0.3, 0.95, 0.5, batch_shape=(n,))
-        ql.reset(init_streams(n, 0))
-        return BatchedRunner(
-            MountainCarEnv(),
-            _learner(QLearningActor(ql), QLearningLoss(ql), ql.alpha),
-            runs=n,
-            envs=envs,
-            episodes=1_000_000,
-            metrics="steps",
-            block=128,
-            compile=compile,
-            fuse=fuse,
-            loop=loop,
-        )
+    the cart-pole's built by recipes/cartpole.py's own ``learners`` and ``runner_options``, mountain car's by
+    recipes/mountain_car.py's ``gpomdp_runner`` and ``qlearning_runner`` (QL: 1e6 episodes per run, not the recipe's
+    1e7: only the curve table's size differs)."""
+    if case.endswith("/mountain_car"):  # recipes/mountain_car.py's own builders, at its default (library) preset
+        args = mountain_car.Args(runs=n, ql_runs=n, ql_envs=envs, ql_episodes=1_000_000, compile=compile)
+        args = select_preset(args, mountain_car.PRESETS)
+        options = dict(fuse=fuse, loop=loop, seed=0)
+        if case == "gpomdp/mountain_car":
+            return mountain_car.gpomdp_runner(args, **options)
+        return mountain_car.qlearning_runner(args, MountainCarEnv(max_steps=200), **options)
     # the cart-pole recipe's own learners and runner settings (recipes/cartpole.py, its default library preset)
     args = select_preset(cartpole.Args(runs=n, episodes=CARTPOLE_EPISODES, compile=compile), cartpole.PRESETS)
     env = CartPoleEnv(max_steps=200)
@@ -270,7 +245,8 @@ def main() -> None:
     print("cells: run-steps/s wall (from CPU time), first call (compiled: compile time) s; Ng: N graphs compiled")
     ql_recipe = None
     if args.compile and "qlearning/mountain_car" in args.cases:  # at its recipe's shape
-        t = throughput("qlearning/mountain_car", QL_RUNS, args.steps, args.repeats, True, 1, QL_ENVS)
+        fuse = RECIPE_FUSE["qlearning/mountain_car"]
+        t = throughput("qlearning/mountain_car", QL_RUNS, args.steps, args.repeats, True, fuse, QL_ENVS)
         ql_recipe = {"runs": QL_RUNS, "envs": QL_ENVS, **t}
         ql_recipe["thesis_budget_s_per_episode_step"] = QL_RUNS * 1e7 / t["cpu_run_steps_per_s"]
         print(

@@ -133,6 +133,44 @@ EVIDENCE = (  # the one-line evidence for the LIBRARY changes (100 runs, seed 0;
 THESIS = {"gpomdp": (53.0, 6e4), "qlearning": (50.0, 1e7)}  # SPEC 6: final steps, episodes to reach them
 
 
+GPOMDP_FUSE = 256
+"""GPOMDP's batched steps per compiled call (one while_loop)."""
+QL_FUSE = 128
+"""QL's batched steps per compiled call (one while_loop): ~1.15x over fuse 1, the same tables."""
+
+
+def gpomdp_runner(args: Args, **options) -> BatchedRunner:
+    """GPOMDP (Algorithm 4, online) with the 2-10-3 softmax ANN, random initial weights per run: a TorchRL loss (reward
+    baseline b optional, 2.6.1) stepped by SGD(alpha), on the preset's inputs; ``options`` override the runner's."""
+    actor = PolicyActor(
+        SoftmaxHead(ANN(2, args.hidden, 3, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)))
+    )
+    loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline)
+    learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
+    task = MountainCarEnv(max_steps=200, observation="scaled" if args.scaled_inputs else "raw")
+    kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="steps", compile=args.compile)
+    return BatchedRunner(task, learner, **{**kw, "fuse": GPOMDP_FUSE, **options})
+
+
+def qlearning_runner(args: Args, env: MountainCarEnv, **options) -> BatchedRunner:
+    """Tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run, ``args.ql_envs`` envs feeding each
+    run's table; SGD(alpha) on its sparse gradient; ``options`` override the runner's."""
+    ql = QLearning(
+        (180, 150),
+        (P_MIN, V_MIN),
+        (P_MAX, V_MAX),
+        3,
+        args.ql_epsilon,
+        args.ql_gamma,
+        args.ql_alpha,
+        batch_shape=(args.ql_runs,),
+        streams=init_streams(args.ql_runs, args.seed),
+    )
+    learner = Learner(QLearningActor(ql), QLearningLoss(ql), torch.optim.SGD([ql.table], lr=ql.alpha))
+    kw = dict(runs=args.ql_runs, envs=args.ql_envs, episodes=args.ql_episodes, seed=args.seed, metrics="steps")
+    return BatchedRunner(env, learner, **{**kw, "block": 128, "fuse": QL_FUSE, "compile": args.compile, **options})
+
+
 def main(args: Args) -> dict:
     args = select_preset(apply_preset(args, QUICK), PRESETS)
     out = Path(args.out)
@@ -148,53 +186,6 @@ def main(args: Args) -> dict:
         ).mean,
     }
 
-    # GPOMDP (Algorithm 4, online) with the 2-10-3 softmax ANN, random initial weights per run; a TorchRL
-    # loss (reward baseline b optional, 2.6.1) stepped by SGD(alpha)
-    def gpomdp():
-        actor = PolicyActor(
-            SoftmaxHead(ANN(2, args.hidden, 3, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)))
-        )
-        loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline)
-        learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
-        task = MountainCarEnv(max_steps=200, observation="scaled" if args.scaled_inputs else "raw")
-        return BatchedRunner(
-            task,
-            learner,
-            runs=args.runs,
-            episodes=args.episodes,
-            seed=args.seed,
-            metrics="steps",
-            compile=args.compile,
-            fuse=256,  # 256 steps per compiled call, one while_loop (benchmarks/training.py)
-        )
-
-    # tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run; SGD(alpha) on its sparse gradient
-    def qlearning():
-        ql = QLearning(
-            (180, 150),
-            (P_MIN, V_MIN),
-            (P_MAX, V_MAX),
-            3,
-            args.ql_epsilon,
-            args.ql_gamma,
-            args.ql_alpha,
-            batch_shape=(args.ql_runs,),
-            streams=init_streams(args.ql_runs, args.seed),
-        )
-        learner = Learner(QLearningActor(ql), QLearningLoss(ql), torch.optim.SGD([ql.table], lr=ql.alpha))
-        return BatchedRunner(
-            env,
-            learner,
-            runs=args.ql_runs,
-            envs=args.ql_envs,
-            episodes=args.ql_episodes,
-            seed=args.seed,
-            metrics="steps",
-            block=128,
-            fuse=128,  # 128 steps per compiled call, one while_loop: ~1.15x over fuse 1, the same tables
-            compile=args.compile,
-        )
-
     notes = {
         "gpomdp": f"{args.runs} runs (thesis 100) x {args.episodes} episodes",
         "qlearning": f"{args.ql_runs} runs (thesis 100), {args.ql_episodes:g} episodes per run (thesis ~1e7), "
@@ -206,7 +197,7 @@ def main(args: Args) -> dict:
         raise ValueError(f"algos: unknown {sorted(unknown)}, expected some of {sorted(THESIS)}")
     results, runs = {}, {}
     for name in algos:
-        runner = {"gpomdp": gpomdp, "qlearning": qlearning}[name]()
+        runner = gpomdp_runner(args) if name == "gpomdp" else qlearning_runner(args, env)
         res = run_learner(runner, args, name)
         if not res.finished:
             raise RuntimeError(f"{name}: stopped before every run had its episodes")
