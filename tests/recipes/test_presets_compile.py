@@ -1,11 +1,11 @@
 """The recipes' compiled preset learners compile and step: each built by its recipe's own code (the preset applied)
 at a tiny N, a few compiled calls at the recipe's ``fuse`` are one graph and give finite numbers equal to the eager
-one-step run's within rounding (6.3's cart-pole, 6.2's cable tracking, 6.4's step 1).
+one-step run's within rounding (6.1's mountain car, 6.3's cart-pole, 6.2's cable tracking, 6.4's step 1).
 
 The library's tests compile the library's learners, not each preset's: a compiler patch once passed them all and
 broke the compile of 6.2's thesis preset. Presets whose compiled graphs are the same (only initial values or
 constants baked into the graph differ) are run once (``CASES``' comments say which were dropped and why). Not here:
-mountain_car.py's learners (built inside its ``main``) and 6.4's step 2 (it starts from step 1's learner)."""
+6.4's step 2 (it starts from step 1's learner)."""
 
 import pytest
 import torch
@@ -13,6 +13,7 @@ from torch._dynamo.utils import counters
 
 from auv_torchrl.envs.cable_tracking import CableTrackingEnv
 from auv_torchrl.envs.cartpole import CartPoleEnv
+from auv_torchrl.envs.mountain_car import MountainCarEnv
 from auv_torchrl.training.cli import select_preset
 from auv_torchrl.training.runner import BatchedRunner
 
@@ -39,7 +40,22 @@ def _two_step(recipe, preset: str, algo: str, compile: bool):
     return recipe.step1_runner(args, algo, env, fuse=None if compile else 1), recipe.STEP1_FUSE[algo]
 
 
-BUILD = {"cartpole": _cartpole, "cable_tracking_sim": _cable_tracking_sim, "two_step": _two_step}
+def _mountain_car(recipe, preset: str, algo: str, compile: bool):
+    args = recipe.Args(runs=RUNS, ql_runs=RUNS, ql_envs=2, ql_episodes=1000, preset=preset, compile=compile)
+    args = select_preset(args, recipe.PRESETS)
+    fuse = recipe.GPOMDP_FUSE if algo == "gpomdp" else recipe.QL_FUSE
+    options = {} if compile else {"fuse": 1}
+    if algo == "gpomdp":
+        return recipe.gpomdp_runner(args, **options), fuse
+    return recipe.qlearning_runner(args, MountainCarEnv(max_steps=200), **options), fuse
+
+
+BUILD = {
+    "cartpole": _cartpole,
+    "mountain_car": _mountain_car,
+    "cable_tracking_sim": _cable_tracking_sim,
+    "two_step": _two_step,
+}
 CASES = [
     # 6.3: GPOMDP's graph is the same in both presets (only the initial K's law differs) and the learner
     # tests/training/test_runner_fused.py compiles (same policy, lambda, alpha): dropped
@@ -55,8 +71,12 @@ CASES = [
     # for the time budget: its barycentric meshes on the cable env are the 6.2 library case's graph but for the
     # reward (continuous) and the two sub-policies' keys
     ("two_step", "library", "nac"),
+    # 6.1: the library GPOMDP (scaled inputs, baseline; the thesis's raw inputs are the same graph but for the
+    # scaling's constants) and QL (the same in both presets)
+    ("mountain_car", "library", "gpomdp"),
+    ("mountain_car", "library", "qlearning"),
 ]
-TOL = {"gpomdp": (1e-3, 1e-5), "nac": (1e-2, 1e-4)}
+TOL = {"gpomdp": (1e-3, 1e-5), "nac": (1e-2, 1e-4), "qlearning": (1e-9, 1e-12)}
 """Compiled against eager (rtol, atol, normwise per tensor), per learner. NAC's critic solve amplifies the rounding by
 cond(A) (cart-pole's ~1e8; 6.4's first solves, from an A of a few transitions): its gains part by up to ~0.5% in 16
 steps, and its inverse and solution (``SOLVED``) are checked finite only (A and b, which they solve, are compared)."""
