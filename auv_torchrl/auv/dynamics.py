@@ -155,14 +155,10 @@ def as_column(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return x.reshape(*x.shape, *([1] * (like.dim() - x.dim())))
 
 
-def damping_cm(vel: torch.Tensor, c) -> torch.Tensor:
-    """D(v) v with the diagonal D of eq. 4.11, component-major [6, ...]."""
-    return (c["lin"] + c["quad"] * vel.abs()) * vel
-
-
-def _rows(col: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The 6 rows of a ``constants`` column [6, ...] (each broadcasting against a state row)."""
-    return col.unbind(0)
+def damping_rows(vel, c) -> list[torch.Tensor]:
+    """D(v) v with the diagonal D of eq. 4.11, as 6 rows for the velocity's 6 rows."""
+    lin, quad = c["lin"].unbind(0), c["quad"].unbind(0)
+    return [(lin[i] + quad[i] * vel[i].abs()) * vel[i] for i in range(6)]
 
 
 def derivative_rows(vel, pose, tau, c, current_world=None):
@@ -185,11 +181,8 @@ def derivative_rows(vel, pose, tau, c, current_world=None):
         cor[0] = cor[0] + xa * (q * vc[2] - r * vc[1])
         cor[1] = cor[1] + ya * (r * vc[0] - pr * vc[2])
         cor[2] = cor[2] + za * (pr * vc[1] - q * vc[0])
-    lin, quad, tau_p, inv_mass = (_rows(c[k]) for k in ("lin", "quad", "tau_p", "inv_mass"))
-    vdot = [
-        ((tau[i] + g[i]) + tau_p[i] - cor[i] - (lin[i] + quad[i] * rel[i].abs()) * rel[i]) * inv_mass[i]
-        for i in range(6)
-    ]
+    tau_p, inv_mass, damping = c["tau_p"].unbind(0), c["inv_mass"].unbind(0), damping_rows(rel, c)
+    vdot = [((tau[i] + g[i]) + tau_p[i] - cor[i] - damping[i]) * inv_mass[i] for i in range(6)]
     return vdot, kinematics_rows(vel, trig)
 
 
