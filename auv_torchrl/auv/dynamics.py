@@ -193,12 +193,6 @@ def derivative_cm(vel: torch.Tensor, pose: torch.Tensor, tau: torch.Tensor, c, c
     return torch.stack(torch.broadcast_tensors(*vdot), 0), torch.stack(torch.broadcast_tensors(*etadot), 0)
 
 
-def state_derivative(y: torch.Tensor, tau: torch.Tensor, c, current_world=None) -> torch.Tensor:
-    """y_dot for the component-major state y = (v, eta) [12, ...] under forces tau [6, ...]."""
-    vdot, etadot = derivative_cm(y[:6], y[6:], tau, c, current_world)
-    return torch.cat([vdot, etadot], 0)
-
-
 def state_derivative_rows(y, tau, c, current_world=None) -> list[torch.Tensor]:
     """y_dot as 12 rows for the state y = (v, eta) as 12 rows under forces tau as 6 rows (``derivative_rows``)."""
     vdot, etadot = derivative_rows(y[:6], y[6:], tau, c, current_world)

@@ -8,20 +8,10 @@ from collections.abc import Callable
 import torch
 
 
-def rk4_step(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, dt_s: float) -> torch.Tensor:
-    """One RK4 step of y' = f(y) over ``dt_s`` (inputs held constant over the step)."""
-    # torch.add(..., alpha=) fuses the scaling into the addition (fewer passes over the batch)
-    k1 = f(y)
-    k2 = f(torch.add(y, k1, alpha=0.5 * dt_s))
-    k3 = f(torch.add(y, k2, alpha=0.5 * dt_s))
-    k4 = f(torch.add(y, k3, alpha=dt_s))
-    return torch.add(y, torch.add(torch.add(k1, k4), torch.add(k2, k3), alpha=2.0), alpha=dt_s / 6.0)
-
-
 def rk4_step_rows(f: Callable[[list], list], y: list, dt_s: float) -> list[torch.Tensor]:
-    """``rk4_step`` on a state held as rows (a list of tensors, ``f`` mapping rows to rows): the same operations
-    per row, so the same numbers; no stage is stacked into one tensor, so a compiled step fuses all four stages
-    into one loop over the batch."""
+    """One classical RK4 step of y' = f(y) over ``dt_s`` (inputs held constant over the step) for a state held as
+    rows (a list of tensors, ``f`` mapping rows to rows): no stage is stacked into one tensor, so a compiled step
+    fuses all four stages into one loop over the batch."""
 
     def shift(k, alpha):
         return [torch.add(a, b, alpha=alpha) for a, b in zip(y, k)]

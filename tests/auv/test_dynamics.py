@@ -166,9 +166,19 @@ def test_acceleration_at_rest_is_force_over_total_mass():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_row_form_rk4_is_the_block_form_bit_for_bit(dtype):
     """The step path's RK4 over rows (``rk4_step_rows`` of ``state_derivative_rows``) does, per element, the
-    operations of the block integrator (``rk4_step`` of ``state_derivative`` on a [12, N] tensor): the same
-    numbers exactly, with per-vehicle parameters and a current."""
-    from auv_torchrl.auv.integrators import rk4_step, rk4_step_rows
+    operations of the classical RK4 on the [12, N] block (of ``derivative_cm``): the same numbers exactly, with
+    per-vehicle parameters and a current."""
+    from auv_torchrl.auv.integrators import rk4_step_rows
+
+    def rk4_step(f, y, dt_s):  # the block form: each stage one [12, N] tensor
+        k1 = f(y)
+        k2 = f(torch.add(y, k1, alpha=0.5 * dt_s))
+        k3 = f(torch.add(y, k2, alpha=0.5 * dt_s))
+        k4 = f(torch.add(y, k3, alpha=dt_s))
+        return torch.add(y, torch.add(torch.add(k1, k4), torch.add(k2, k3), alpha=2.0), alpha=dt_s / 6.0)
+
+    def state_derivative(y, tau, c, current):
+        return torch.cat(dynamics.derivative_cm(y[:6], y[6:], tau, c, current), 0)
 
     g = torch.Generator().manual_seed(3)
     n = 37
@@ -178,7 +188,7 @@ def test_row_form_rk4_is_the_block_form_bit_for_bit(dtype):
     y = torch.randn(12, n, generator=g, dtype=dtype) * 0.3
     tau = torch.randn(6, n, generator=g, dtype=dtype) * 5
     current = torch.randn(n, 3, generator=g, dtype=dtype) * 0.1
-    block = rk4_step(lambda y_: dynamics.state_derivative(y_, tau, c, current), y, 0.1)
+    block = rk4_step(lambda y_: state_derivative(y_, tau, c, current), y, 0.1)
     rows = rk4_step_rows(lambda y_: dynamics.state_derivative_rows(y_, tau.unbind(0), c, current), list(y), 0.1)
     assert torch.equal(torch.stack(rows, 0), block)
     assert not torch.equal(block, y)  # the step moved the state
