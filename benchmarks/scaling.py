@@ -80,12 +80,7 @@ def parse_runner_options(items: list[str]) -> dict:
 
 def build_runner(case: str, n: int, options: dict) -> BatchedRunner:
     """``training._runner(case, n, compile=True)`` with ``options`` overriding its BatchedRunner arguments."""
-    original = training.BatchedRunner
-    training.BatchedRunner = lambda *a, **kw: original(*a, **{**kw, **options})
-    try:
-        return training._runner(case, n, True)
-    finally:
-        training.BatchedRunner = original
+    return training._runner(case, n, True, **options)
 
 
 def tensor_bytes(obj, seen: set | None = None) -> int:

@@ -13,10 +13,11 @@
                                                      # from results/*/checkpoints (no rerun)
 
 A run-step is one transition of one run (act, env step, learner update, episode bookkeeping), timed on the
-path the recipes take: the learners, envs and runner settings of the recipes' default (library) preset
-(``_runner``), stepped by ``BatchedRunner.run`` (without the checkpoint file the recipes write every 5e4-1e5
-steps: each timing's final save would dominate it, QL's streams and curves are ~400 MB); compiled means
-``torch.compile`` with inductor's C++ wrapper, as ``run`` always does. ``fuse`` is the runner's steps per
+path the recipes take: the learners, envs and runner settings of the recipes' default (library) preset, built
+by the recipes' own ``make_env`` and ``make_runner`` (``_runner``), stepped by ``BatchedRunner.run`` (without the
+checkpoint file the recipes write every 5e4-1e5 steps: each timing's final save would dominate it, QL's streams
+and curves are ~400 MB); compiled means ``torch.compile`` with inductor's C++ wrapper, as ``run`` always does.
+``fuse`` is the runner's steps per
 compiled call ("recipe": each recipe's own value, ``RECIPE_FUSE``), run by the graph's while_loop (the runner's
 default) or, with ``--unrolled K ...``, also as K steps unrolled (``loop=False``, "unrolled K=..." rows). N runs
 step together as one batch, so run-steps/s = N x batched steps/s (the fixed cost of one ``run`` call, which a recipe
@@ -41,8 +42,6 @@ from pathlib import Path
 import torch
 from torch._dynamo.utils import counters
 
-from auv_torchrl.envs.cartpole import CartPoleEnv
-from auv_torchrl.envs.mountain_car import MountainCarEnv
 from auv_torchrl.io import write_json
 from auv_torchrl.training.cli import select_preset
 from auv_torchrl.training.runner import BatchedRunner
@@ -67,23 +66,25 @@ RECIPE_FUSE = {
 QL_RUNS, QL_ENVS = mountain_car.Args.ql_runs, mountain_car.Args.ql_envs  # the recipe QL's runs, envs feeding each table
 
 
-def _runner(case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1, loop: bool = True) -> BatchedRunner:
-    """The recipes' learners at their default (library) preset at ``n`` runs (``envs`` per run: Q-learning only):
-    the cart-pole's built by recipes/cartpole.py's own ``learners`` and ``runner_options``, mountain car's by
-    recipes/mountain_car.py's ``gpomdp_runner`` and ``qlearning_runner`` (QL: 1e6 episodes per run, not the recipe's
-    1e7: only the curve table's size differs)."""
-    if case.endswith("/mountain_car"):  # recipes/mountain_car.py's own builders, at its default (library) preset
+RECIPES = {"cartpole": cartpole, "mountain_car": mountain_car}
+
+
+def _runner(
+    case: str, n: int, compile: bool, fuse: int = 1, envs: int = 1, loop: bool = True, **options
+) -> BatchedRunner:
+    """The recipes' learners at their default (library) preset at ``n`` runs (``envs`` per run), each built by its
+    recipe's own ``make_env`` and ``make_runner`` (recipes/cartpole.py, recipes/mountain_car.py; QL: 1e6 episodes
+    per run, not the recipe's 1e7: only the curve table's size differs); ``options`` override the runner's."""
+    algo, task = case.split("/")
+    recipe = RECIPES[task]
+    if task == "mountain_car":
         args = mountain_car.Args(runs=n, ql_runs=n, ql_envs=envs, ql_episodes=1_000_000, compile=compile)
-        args = select_preset(args, mountain_car.PRESETS)
-        options = dict(fuse=fuse, loop=loop, seed=0)
-        if case == "gpomdp/mountain_car":
-            return mountain_car.gpomdp_runner(args, **options)
-        return mountain_car.qlearning_runner(args, MountainCarEnv(max_steps=200), **options)
-    # the cart-pole recipe's own learners and runner settings (recipes/cartpole.py, its default library preset)
-    args = select_preset(cartpole.Args(runs=n, episodes=CARTPOLE_EPISODES, compile=compile), cartpole.PRESETS)
-    env = CartPoleEnv(max_steps=200)
-    learner = cartpole.learners(args, env)[case.split("/")[0]]
-    return BatchedRunner(env, learner, **cartpole.runner_options(args, fuse, loop))
+    else:
+        args = cartpole.Args(runs=n, episodes=CARTPOLE_EPISODES, compile=compile)
+    args = select_preset(args, recipe.PRESETS)
+    if algo != "qlearning" and envs != 1:  # (QL's envs are the recipe's ql_envs)
+        options = {"envs": envs, **options}
+    return recipe.make_runner(args, algo, recipe.make_env(args, algo), **{"fuse": fuse, "loop": loop, **options})
 
 
 def throughput(

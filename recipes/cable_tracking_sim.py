@@ -112,9 +112,16 @@ fuse=1 run's numbers (the barycentric learner's bit for bit, checked over severa
 APPROXIMATORS = ("gpomdp_ann", "gpomdp_barycentric")
 
 
-def learner(args: Args, name: str) -> Learner:
+def make_env(args: Args, name: str | None = None) -> CableTrackingEnv:
+    """The recipe's env, the same for both approximators: ``args.runs`` simulated Ictineu vehicles over the straight
+    cable with the discrete reward of 6.2.1 (``name``: taken for the recipes' common builder shape)."""
+    return CableTrackingEnv(batch_size=(args.runs,), reward="discrete")
+
+
+def learner(args: Args, name: str, env: CableTrackingEnv | None = None) -> Learner:
     """Approximator ``name``'s GPOMDP learner (Algorithm 4 as a TorchRL loss, SGD(alpha)): a Gaussian policy around
-    the 4-3-2 ANN or the two barycentric sub-policies (6.2.2, 6.2.3), at ``args``' settings."""
+    the 4-3-2 ANN or the two barycentric sub-policies (6.2.2, 6.2.3), at ``args``' settings (``env``: not needed,
+    taken for the recipes' common builder shape)."""
     streams = init_streams(args.runs, args.seed)
     if name == "gpomdp_ann":
         mean = ANN(4, args.hidden, 2, batch_shape=(args.runs,), streams=streams)
@@ -127,24 +134,19 @@ def learner(args: Args, name: str) -> Learner:
     return Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
 
 
-def make_runner(args: Args, name: str, env: CableTrackingEnv, fuse: int | None = None) -> BatchedRunner:
-    """The batched runner of approximator ``name``'s learner on ``env`` as the recipe steps it (``fuse``: default
-    ``FUSE[name]``)."""
-    return BatchedRunner(
-        env,
-        learner(args, name),
-        runs=args.runs,
-        episodes=args.episodes,
-        seed=args.seed,
-        metrics="return",
-        compile=args.compile,
-        fuse=FUSE[name] if fuse is None else fuse,
-    )
+def make_runner(args: Args, name: str, env: CableTrackingEnv, **options) -> BatchedRunner:
+    """The batched runner of approximator ``name``'s learner on ``env`` as the recipe steps it; ``options``
+    override the runner's arguments (``fuse=None``: the recipe's ``FUSE[name]``)."""
+    model = learner(args, name, env)
+    kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile)
+    options = {**kw, **options}
+    options["fuse"] = FUSE[name] if options.get("fuse") is None else options["fuse"]
+    return BatchedRunner(env, model, **options)
 
 
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
     """Both approximators' learning curves, the reference levels and what was run."""
-    env = CableTrackingEnv(batch_size=(args.runs,), reward="discrete")
+    env = make_env(args)
     refs = {
         "proportional controller": mean_returns(proportional_action, args.reference_starts, args.seed)["reward"],
         "no action": mean_returns(zero_action, args.reference_starts, args.seed)["reward"],

@@ -163,67 +163,64 @@ FUSE = 256
 inverse inside the graph, at any fuse)."""
 
 
-def learners(args: Args, env: CartPoleEnv) -> dict[str, Learner]:
-    """GPOMDP (Algorithm 4) and NAC with LSTD-Q(lambda) (Algorithm 10) on the linear Gaussian of 6.3.2 at ``args``'
-    settings (a preset already applied), each a TorchRL loss stepped by SGD(alpha), from the same initial K per
-    run (``initial_gain``)."""
+LEARNERS = ("gpomdp", "nac")
+
+
+def make_env(args: Args, name: str | None = None) -> CartPoleEnv:
+    """The recipe's env: the linearised cart-pole of eq. 6.4 with the 200-step cap (SPEC 2.2), the same for both
+    learners (``args`` and ``name``: taken for the recipes' common builder shape)."""
+    return CartPoleEnv(max_steps=200)
+
+
+def learner(args: Args, name: str, env: CartPoleEnv | None = None) -> Learner:
+    """Learner ``name`` on the linear Gaussian of 6.3.2 at ``args``' settings (a preset already applied), a TorchRL
+    loss stepped by SGD(alpha): "gpomdp" (Algorithm 4) or "nac" with LSTD-Q(lambda) (Algorithm 10); both start from
+    the same initial K per run (``initial_gain`` of ``env``'s LQR gain; ``env``: default ``make_env``)."""
+    if name not in LEARNERS:
+        raise ValueError(f"name: must be one of {LEARNERS}, got {name!r}")
     if args.nac_max_kl < 0:
         raise ValueError(f"nac_max_kl: must be >= 0 (0: off), got {args.nac_max_kl}")
+    env = make_env(args) if env is None else env
     k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
-
-    def actor():
-        policy = LinearGaussian(4, 1, sigma2=args.sigma2, batch_shape=(args.runs,))
-        with torch.no_grad():
-            policy.mean.K.copy_(initial_gain(args, k_lqr))
-        return PolicyActor(policy)
-
-    gpomdp_actor, nac_actor = actor(), actor()
-    trust_region = (  # the KL cap needs the optimizer's alpha: it bounds the KL of the step alpha w
-        dict(max_kl=args.nac_max_kl, fisher_rate=args.nac_fisher_rate, step_size=args.nac_alpha)
-        if args.nac_max_kl > 0
-        else {}
-    )
-    losses = {
-        "gpomdp": (GPOMDPLoss(gpomdp_actor, lmbda=args.gpomdp_lmbda), args.gpomdp_alpha),
-        "nac": (
-            NACLoss(
-                nac_actor,
-                QuadraticFeatures(4),
-                lmbda=args.nac_lmbda,
-                gamma=args.nac_gamma,
-                beta=args.nac_beta,
-                epsilon=args.nac_epsilon,
-                lag=args.nac_lag,
-                solver=args.nac_solver,
-                noise_features=args.nac_noise_features,
-                **trust_region,
-            ),
-            args.nac_alpha,
-        ),
-    }
-    return {
-        name: Learner(loss.actor_network, loss, torch.optim.SGD(loss.actor_network.parameters(), lr=alpha))
-        for name, (loss, alpha) in losses.items()
-    }
+    policy = LinearGaussian(4, 1, sigma2=args.sigma2, batch_shape=(args.runs,))
+    with torch.no_grad():
+        policy.mean.K.copy_(initial_gain(args, k_lqr))
+    actor = PolicyActor(policy)
+    if name == "gpomdp":
+        loss, alpha = GPOMDPLoss(actor, lmbda=args.gpomdp_lmbda), args.gpomdp_alpha
+    else:
+        trust_region = (  # the KL cap needs the optimizer's alpha: it bounds the KL of the step alpha w
+            dict(max_kl=args.nac_max_kl, fisher_rate=args.nac_fisher_rate, step_size=args.nac_alpha)
+            if args.nac_max_kl > 0
+            else {}
+        )
+        loss = NACLoss(
+            actor,
+            QuadraticFeatures(4),
+            lmbda=args.nac_lmbda,
+            gamma=args.nac_gamma,
+            beta=args.nac_beta,
+            epsilon=args.nac_epsilon,
+            lag=args.nac_lag,
+            solver=args.nac_solver,
+            noise_features=args.nac_noise_features,
+            **trust_region,
+        )
+        alpha = args.nac_alpha
+    return Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=alpha))
 
 
-def runner_options(args: Args, fuse: int = FUSE, loop: bool = True) -> dict:
-    """``BatchedRunner``'s keyword arguments (after the env and the learner) as the recipe steps each learner."""
-    return dict(
-        runs=args.runs,
-        episodes=args.episodes,
-        seed=args.seed,
-        metrics="return",
-        compile=args.compile,
-        fuse=fuse,
-        loop=loop,
-    )
+def make_runner(args: Args, name: str, env: CartPoleEnv, **options) -> BatchedRunner:
+    """The batched runner of learner ``name`` on ``env`` as the recipe steps it (``FUSE`` steps per compiled call,
+    a while_loop); ``options`` override the runner's arguments."""
+    kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile)
+    return BatchedRunner(env, learner(args, name, env), **{**kw, "fuse": FUSE, "loop": True, **options})
 
 
 def main(args: Args) -> dict:
     args = select_preset(apply_preset(args, QUICK), PRESETS)
     out = Path(args.out)
-    env = CartPoleEnv(max_steps=200)
+    env = make_env(args)
     lqr = references.cartpole_lqr_return(args.reference_starts, args.seed).mean
     # NAC discounts by gamma (6.3.3): the optimum of that discounted cost, scored on this metric
     discounted = references.cartpole_lqr_return(args.reference_starts, args.seed, gamma=args.nac_gamma).mean
@@ -231,9 +228,9 @@ def main(args: Args) -> dict:
 
     k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
     results, walls = {}, {}
-    for name, learner in learners(args, env).items():
-        loss = learner.loss
-        runner = BatchedRunner(env, learner, **runner_options(args))
+    for name in LEARNERS:
+        runner = make_runner(args, name, env)
+        loss = runner.learners[0].loss
         res = run_learner(runner, args, name)
         walls[name] = (runner.wall_s, res.steps)
         K = loss.actor_network.policy.K.detach()[:, 0]

@@ -139,42 +139,68 @@ QL_FUSE = 128
 """QL's batched steps per compiled call (one while_loop): ~1.15x over fuse 1, the same tables."""
 
 
-def gpomdp_runner(args: Args, **options) -> BatchedRunner:
-    """GPOMDP (Algorithm 4, online) with the 2-10-3 softmax ANN, random initial weights per run: a TorchRL loss (reward
-    baseline b optional, 2.6.1) stepped by SGD(alpha), on the preset's inputs; ``options`` override the runner's."""
-    actor = PolicyActor(
-        SoftmaxHead(ANN(2, args.hidden, 3, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)))
-    )
-    loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline)
-    learner = Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
-    task = MountainCarEnv(max_steps=200, observation="scaled" if args.scaled_inputs else "raw")
-    kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="steps", compile=args.compile)
-    return BatchedRunner(task, learner, **{**kw, "fuse": GPOMDP_FUSE, **options})
+LEARNERS = ("gpomdp", "qlearning")
 
 
-def qlearning_runner(args: Args, env: MountainCarEnv, **options) -> BatchedRunner:
-    """Tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run, ``args.ql_envs`` envs feeding each
-    run's table; SGD(alpha) on its sparse gradient; ``options`` override the runner's."""
-    ql = QLearning(
-        (180, 150),
-        (P_MIN, V_MIN),
-        (P_MAX, V_MAX),
-        3,
-        args.ql_epsilon,
-        args.ql_gamma,
-        args.ql_alpha,
-        batch_shape=(args.ql_runs,),
-        streams=init_streams(args.ql_runs, args.seed),
+def make_env(args: Args, name: str) -> MountainCarEnv:
+    """Learner ``name``'s env: mountain car with the 200-step cap (SPEC 2.1); GPOMDP's ANN sees the state scaled onto
+    [-1, 1]^2 with ``args.scaled_inputs``, QL's grid the raw state."""
+    if name not in LEARNERS:
+        raise ValueError(f"name: must be one of {LEARNERS}, got {name!r}")
+    scaled = name == "gpomdp" and args.scaled_inputs
+    return MountainCarEnv(max_steps=200, observation="scaled" if scaled else "raw")
+
+
+def learner(args: Args, name: str, env: MountainCarEnv | None = None) -> Learner:
+    """Learner ``name`` at ``args``' settings, stepped by SGD(alpha): "gpomdp", GPOMDP (Algorithm 4, online) with the
+    2-10-3 softmax ANN, random initial weights per run, a TorchRL loss (reward baseline b optional, 2.6.1), or
+    "qlearning", tabular QL (Algorithm 2), 180 x 150 grid, random initial table per run, SGD(alpha) on its sparse
+    gradient (``env``: not needed, taken for the recipes' common builder shape)."""
+    if name == "gpomdp":
+        actor = PolicyActor(
+            SoftmaxHead(ANN(2, args.hidden, 3, batch_shape=(args.runs,), streams=init_streams(args.runs, args.seed)))
+        )
+        loss = GPOMDPLoss(actor, lmbda=args.lmbda, baseline=args.baseline)
+        return Learner(actor, loss, torch.optim.SGD(actor.parameters(), lr=args.alpha))
+    if name == "qlearning":
+        ql = QLearning(
+            (180, 150),
+            (P_MIN, V_MIN),
+            (P_MAX, V_MAX),
+            3,
+            args.ql_epsilon,
+            args.ql_gamma,
+            args.ql_alpha,
+            batch_shape=(args.ql_runs,),
+            streams=init_streams(args.ql_runs, args.seed),
+        )
+        return Learner(QLearningActor(ql), QLearningLoss(ql), torch.optim.SGD([ql.table], lr=ql.alpha))
+    raise ValueError(f"name: must be one of {LEARNERS}, got {name!r}")
+
+
+def make_runner(args: Args, name: str, env: MountainCarEnv, **options) -> BatchedRunner:
+    """The batched runner of learner ``name`` on ``env`` (``make_env(args, name)``'s observation) as the recipe steps
+    it: GPOMDP's ``args.runs`` runs, QL's ``args.ql_runs`` runs with ``args.ql_envs`` envs feeding each run's table;
+    ``options`` override the runner's arguments."""
+    model = learner(args, name, env)
+    want = make_env(args, name).observation_mode
+    if env.observation_mode != want:
+        raise ValueError(
+            f"env: {name} at these args observes the {want} state, got an env observing {env.observation_mode!r}"
+        )
+    if name == "gpomdp":
+        kw = dict(runs=args.runs, episodes=args.episodes, fuse=GPOMDP_FUSE)
+    else:
+        kw = dict(runs=args.ql_runs, envs=args.ql_envs, episodes=args.ql_episodes, block=128, fuse=QL_FUSE)
+    return BatchedRunner(
+        env, model, **{**kw, "seed": args.seed, "metrics": "steps", "compile": args.compile, **options}
     )
-    learner = Learner(QLearningActor(ql), QLearningLoss(ql), torch.optim.SGD([ql.table], lr=ql.alpha))
-    kw = dict(runs=args.ql_runs, envs=args.ql_envs, episodes=args.ql_episodes, seed=args.seed, metrics="steps")
-    return BatchedRunner(env, learner, **{**kw, "block": 128, "fuse": QL_FUSE, "compile": args.compile, **options})
 
 
 def main(args: Args) -> dict:
     args = select_preset(apply_preset(args, QUICK), PRESETS)
     out = Path(args.out)
-    env = MountainCarEnv(max_steps=200)
+    env = make_env(args, "qlearning")  # the raw state: the references' and the greedy tables' env
 
     # reference levels (SPEC 2.1), same env and start law
     vi_grid = args.vi_grid
@@ -197,7 +223,7 @@ def main(args: Args) -> dict:
         raise ValueError(f"algos: unknown {sorted(unknown)}, expected some of {sorted(THESIS)}")
     results, runs = {}, {}
     for name in algos:
-        runner = gpomdp_runner(args) if name == "gpomdp" else qlearning_runner(args, env)
+        runner = make_runner(args, name, env if name == "qlearning" else make_env(args, name))
         res = run_learner(runner, args, name)
         if not res.finished:
             raise RuntimeError(f"{name}: stopped before every run had its episodes")

@@ -284,30 +284,64 @@ and 8 divides ``maintain_every``)."""
 STEP1_LEARNERS = {"nac": nac_learners, "gpomdp": gpomdp_learners}
 
 
-def step1_runner(args: Args, algo: str, env: CableTrackingEnv, fuse: int | None = None) -> BatchedRunner:
-    """Step 1's batched runner of ``algo``'s two sub-policy learners on ``env`` as the recipe steps them (``fuse``:
-    default ``STEP1_FUSE[algo]``)."""
-    if algo not in STEP1_LEARNERS:
-        raise ValueError(f"algo: must be one of {tuple(STEP1_LEARNERS)}, got {algo!r}")
-    return BatchedRunner(
-        env,
-        STEP1_LEARNERS[algo](args, args.runs, init_streams(args.runs, args.seed)),
-        runs=args.runs,
-        episodes=args.episodes,
+def make_env(args: Args, name: str) -> CableTrackingEnv:
+    """Step 1's simulator for learner ``name`` (``"nac"``, ``"gpomdp"``): ``args.runs`` vehicles, continuous rewards
+    (6.4.2). Step 2's "real" vehicles: ``real_env``."""
+    if name not in STEP1_LEARNERS:
+        raise ValueError(f"name: must be one of {tuple(STEP1_LEARNERS)} (step 2: real_env), got {name!r}")
+    return CableTrackingEnv(batch_size=(args.runs,), reward="continuous")
+
+
+def real_env(args: Args, **env_options) -> CableTrackingEnv:
+    """The ``tests`` "real" vehicles (``RealityGap``) in long runs (6.4.5), one per test; ``env_options`` go to
+    ``CableTrackingEnv``."""
+    return CableTrackingEnv(
+        reward="continuous",
+        long_run=True,
+        long_run_max_steps=args.real_max_steps,
+        reality_gap=RealityGap(seed=args.seed),
+        batch_size=(args.tests,),
         seed=args.seed,
-        metrics=DOF_METRICS,
-        action_keys=ACTION_KEYS,
-        compile=args.compile,
-        fuse=STEP1_FUSE[algo] if fuse is None else fuse,
+        **env_options,
     )
+
+
+def learner(args: Args, name: str, env: CableTrackingEnv | None = None, nac_state: dict | None = None) -> list[Learner]:
+    """Learner ``name``'s two sub-policy learners (sway, yaw; 6.4.2): step 1's ``"nac"`` or ``"gpomdp"`` for
+    ``args.runs`` runs from ``init_streams``, or step 2's (``STEP2``): step 1's NAC learner ``nac_state["best"]`` of
+    ``nac_state`` (the NAC losses' state dicts per DoF, ``step1``'s) copied onto each of the ``args.tests`` "real"
+    vehicles, actor, critic and LSTD-Q statistics (6.4.1, 6.4.5) (``env``: not needed, taken for the recipes'
+    common builder shape)."""
+    if name in STEP1_LEARNERS:
+        return STEP1_LEARNERS[name](args, args.runs, init_streams(args.runs, args.seed))
+    if name != STEP2:
+        raise ValueError(f"name: must be one of {(*STEP1_LEARNERS, STEP2)}, got {name!r}")
+    if nac_state is None:
+        raise ValueError(f"nac_state: {STEP2} starts from step 1's NAC learner, got None")
+    learners = nac_learners(args, args.tests, None)
+    for d, L in zip(DOFS, learners):
+        L.loss.load_state_dict(select_run(nac_state[d], nac_state["best"], args.tests))
+    return learners
+
+
+def make_runner(args: Args, name: str, env: CableTrackingEnv, **options) -> BatchedRunner:
+    """Step 1's batched runner of ``name``'s two sub-policy learners (``"nac"``, ``"gpomdp"``) on ``env`` as the
+    recipe steps them; ``options`` override the runner's arguments (``fuse=None``: the recipe's ``STEP1_FUSE``).
+    Step 2 runs through ``step2_long_runs`` (the mission's turns between the long runs)."""
+    if name not in STEP1_LEARNERS:
+        raise ValueError(f"name: must be one of {tuple(STEP1_LEARNERS)} (step 2: step2_long_runs), got {name!r}")
+    kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics=DOF_METRICS, action_keys=ACTION_KEYS)
+    options = {**kw, "compile": args.compile, **options}
+    options["fuse"] = STEP1_FUSE[name] if options.get("fuse") is None else options["fuse"]
+    return BatchedRunner(env, learner(args, name, env), **options)
 
 
 def step1(args: Args, out: Path):
     """NAC and GPOMDP sub-policies in the simulator; returns the per-DoF curves and the NAC losses' states."""
-    env = CableTrackingEnv(batch_size=(args.runs,), reward="continuous")
+    env = make_env(args, "nac")  # one simulator for both learners
     curves, learners, walls = {}, {}, {}
     for algo in STEP1_LEARNERS:
-        runner = step1_runner(args, algo, env)
+        runner = make_runner(args, algo, env)
         learners[algo] = runner.learners
         res = run_learner(runner, args, f"step1_{algo}", label=f"step 1 {algo}")
         walls[algo] = runner.wall_s  # stepping time, summed over resumed sessions
@@ -316,22 +350,20 @@ def step1(args: Args, out: Path):
 
 
 def real_vehicles(args: Args, nac_state: dict, **env_options) -> tuple[CableTrackingEnv, list[Learner]]:
-    """The ``tests`` "real" vehicles (``RealityGap``) in long runs (6.4.5), one per test, and step 1's best NAC
-    learner (actor, critic, LSTD-Q statistics) copied onto each; ``env_options`` go to ``CableTrackingEnv``."""
-    n = args.tests
-    env = CableTrackingEnv(
-        reward="continuous",
-        long_run=True,
-        long_run_max_steps=args.real_max_steps,
-        reality_gap=RealityGap(seed=args.seed),
-        batch_size=(n,),
-        seed=args.seed,
-        **env_options,
-    )
-    learners = nac_learners(args, n, None)
-    for d, L in zip(DOFS, learners):
-        L.loss.load_state_dict(select_run(nac_state[d], nac_state["best"], n))
-    return env, learners
+    """Step 2's env (``real_env``, ``env_options`` to ``CableTrackingEnv``) and learners (``learner(args, STEP2)``:
+    step 1's best NAC learner on each vehicle)."""
+    env = real_env(args, **env_options)
+    return env, learner(args, STEP2, env, nac_state=nac_state)
+
+
+def step2_long_runs(args: Args, env: CableTrackingEnv, learners: list[Learner], **options):
+    """Step 2's long runs (6.4.5) of ``learners`` on the real vehicles ``env`` as the recipe runs them
+    (``long_runs``: the mission's turn between runs, learning online); ``options`` override ``long_runs``'
+    arguments. Returns its ``(runner, traces)``."""
+    vision = env.observation_mode == "vision"
+    metrics = DOF_METRICS | TRUE_METRICS | {"steps": STEPS} | ({"detected": "cable_detected"} if vision else {})
+    kw = dict(runs=args.real_runs, seed=args.seed + 7, metrics=metrics, action_keys=ACTION_KEYS)
+    return long_runs(env, learners, **{**kw, "compile": args.compile and not vision, **options})
 
 
 def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
@@ -346,19 +378,15 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
     def altitude(runs_done):  # 1.2 m during runs altitude_up_run .. altitude_down_run - 1 (fig. 55)
         return torch.where((runs_done >= args.altitude_up_run) & (runs_done < args.altitude_down_run), 1.2, 0.8)
 
-    runner, traces = long_runs(
+    runner, traces = step2_long_runs(  # the vision system (OpenCV) runs eagerly
+        args,
         env,
         learners,
-        runs=args.real_runs,
-        seed=args.seed + 7,
-        metrics=DOF_METRICS | TRUE_METRICS | {"steps": STEPS} | ({"detected": "cable_detected"} if vision else {}),
-        action_keys=ACTION_KEYS,
         altitude=altitude,
         record={"theta": ("observation", 0), "x_g": ("observation", 2)},
         checkpoint=Path(args.out) / "checkpoints" / f"step2_{args.observation}.pt",
         checkpoint_every=args.step2_checkpoint_every,
         resume=args.resume,
-        compile=args.compile and not vision,  # the vision system (OpenCV) runs eagerly
     )
     metrics = {k: c.numpy() for k, c in runner.metrics.items()}
     per_dof = {d: metrics[d] for d in DOFS}

@@ -122,7 +122,6 @@ def test_scaling_runner_options_reach_the_runner_and_unknown_ones_raise():
     assert scaling.parse_runner_options(["block=128", "episodes=50"]) == {"block": 128, "episodes": 50}
     runner = scaling.build_runner("gpomdp/cartpole", 3, {"block": 128, "episodes": 50})
     assert runner.block == 128 and runner.episodes == 50 and runner.runs == 3 and runner.compiled
-    assert scaling.training.BatchedRunner is scaling.BatchedRunner  # the override is undone
     for bad, match in (("no_such_option=1", "no_such_option"), ("runs=4", "runs"), ("block", "KEY=VALUE")):
         with pytest.raises(ValueError, match=match):
             scaling.parse_runner_options([bad])

@@ -1,61 +1,41 @@
-"""The recipes' compiled preset learners compile and step: each built by its recipe's own code (the preset applied)
-at a tiny N, a few compiled calls at the recipe's ``fuse`` are one graph and give finite numbers equal to the eager
-one-step run's within rounding (6.1's mountain car, 6.3's cart-pole, 6.2's cable tracking, 6.4's step 1).
+"""The recipes' compiled preset learners compile and step: each built by its recipe's own code (the preset applied,
+``make_env`` and ``make_runner``) at a tiny N, a few compiled calls at the recipe's ``fuse`` are one graph and give
+finite numbers equal to the eager one-step run's within rounding (6.1's mountain car, 6.3's cart-pole, 6.2's cable
+tracking, 6.4's step 1, and 6.4's step 2 from a step-1 learner).
 
 The library's tests compile the library's learners, not each preset's: a compiler patch once passed them all and
 broke the compile of 6.2's thesis preset. Presets whose compiled graphs are the same (only initial values or
-constants baked into the graph differ) are run once (``CASES``' comments say which were dropped and why). Not here:
-6.4's step 2 (it starts from step 1's learner)."""
+constants baked into the graph differ) are run once (``CASES``' comments say which were dropped and why)."""
 
 import pytest
 import torch
 from torch._dynamo.utils import counters
 
-from auv_torchrl.envs.cable_tracking import CableTrackingEnv
-from auv_torchrl.envs.cartpole import CartPoleEnv
-from auv_torchrl.envs.mountain_car import MountainCarEnv
 from auv_torchrl.training.cli import select_preset
-from auv_torchrl.training.runner import BatchedRunner
 
 RUNS = 2
 CALLS = 2  # compiled calls of the recipe's fuse per case (the first compiles)
-
-
-def _cartpole(recipe, preset: str, algo: str, compile: bool):
-    args = select_preset(recipe.Args(runs=RUNS, preset=preset, compile=compile), recipe.PRESETS)
-    env = CartPoleEnv(max_steps=200)
-    options = recipe.runner_options(args, fuse=recipe.FUSE if compile else 1)
-    return BatchedRunner(env, recipe.learners(args, env)[algo], **options), recipe.FUSE
-
-
-def _cable_tracking_sim(recipe, preset: str, algo: str, compile: bool):
-    args = select_preset(recipe.Args(runs=RUNS, preset=preset, compile=compile), recipe.PRESETS)
-    env = CableTrackingEnv(batch_size=(RUNS,), reward="discrete")
-    return recipe.make_runner(args, algo, env, fuse=None if compile else 1), recipe.FUSE[algo]
-
-
-def _two_step(recipe, preset: str, algo: str, compile: bool):
-    args = select_preset(recipe.Args(runs=RUNS, preset=preset, compile=compile), recipe.PRESETS)
-    env = CableTrackingEnv(batch_size=(RUNS,), reward="continuous")
-    return recipe.step1_runner(args, algo, env, fuse=None if compile else 1), recipe.STEP1_FUSE[algo]
-
-
-def _mountain_car(recipe, preset: str, algo: str, compile: bool):
-    args = recipe.Args(runs=RUNS, ql_runs=RUNS, ql_envs=2, ql_episodes=1000, preset=preset, compile=compile)
-    args = select_preset(args, recipe.PRESETS)
-    fuse = recipe.GPOMDP_FUSE if algo == "gpomdp" else recipe.QL_FUSE
-    options = {} if compile else {"fuse": 1}
-    if algo == "gpomdp":
-        return recipe.gpomdp_runner(args, **options), fuse
-    return recipe.qlearning_runner(args, MountainCarEnv(max_steps=200), **options), fuse
-
-
-BUILD = {
-    "cartpole": _cartpole,
-    "mountain_car": _mountain_car,
-    "cable_tracking_sim": _cable_tracking_sim,
-    "two_step": _two_step,
+ARGS = {"mountain_car": dict(ql_runs=RUNS, ql_envs=2, ql_episodes=1000), "two_step": dict(tests=RUNS)}
+"""Each recipe's ``Args`` beside ``runs=RUNS``: tiny QL tables and envs, one "real" vehicle per run in step 2."""
+FUSE = {
+    "cartpole": lambda r, algo: r.FUSE,
+    "cable_tracking_sim": lambda r, algo: r.FUSE[algo],
+    "two_step": lambda r, algo: r.STEP1_FUSE[algo],
+    "mountain_car": lambda r, algo: r.GPOMDP_FUSE if algo == "gpomdp" else r.QL_FUSE,
 }
+"""The fuse each recipe steps learner ``algo`` at."""
+
+
+def _args(recipe, name: str, preset: str, compile: bool):
+    return select_preset(recipe.Args(runs=RUNS, preset=preset, compile=compile, **ARGS.get(name, {})), recipe.PRESETS)
+
+
+def _build(recipe, name: str, preset: str, algo: str, compile: bool):
+    """The recipe's runner of ``algo`` at ``preset``: compiled at its fuse, or eager at fuse 1."""
+    args = _args(recipe, name, preset, compile)
+    return recipe.make_runner(args, algo, recipe.make_env(args, algo), **({} if compile else {"fuse": 1}))
+
+
 CASES = [
     # 6.3: GPOMDP's graph is the same in both presets (only the initial K's law differs) and the learner
     # tests/training/test_runner_fused.py compiles (same policy, lambda, alpha): dropped
@@ -97,19 +77,8 @@ def _assert_close(got: torch.Tensor, want: torch.Tensor, rtol: float, atol: floa
     assert err <= rtol * scale + atol, f"{what}: max |compiled - eager| {err:.3g} against max |eager| {scale:.3g}"
 
 
-@pytest.mark.parametrize("name, preset, algo", CASES)
-def test_preset_learner_compiles_and_steps_as_eager(name, preset, algo, load_recipe):
-    recipe = load_recipe(name)
-    compiled, fuse = BUILD[name](recipe, preset, algo, compile=True)
-    eager, _ = BUILD[name](recipe, preset, algo, compile=False)
-    assert compiled.compiled and compiled.fuse == fuse and not eager.compiled and eager.fuse == 1
-    steps = CALLS * fuse
-    counters.clear()
-    res_c = compiled.run(until_step=steps)
-    # one graph, no break back to eager (a break runs part of the step uncompiled, silently)
-    assert counters["stats"]["unique_graphs"] == 1 and not counters["graph_break"]
-    res_e = eager.run(until_step=steps)
-    assert res_c.steps == res_e.steps == steps
+def _assert_as_eager(compiled, eager, metrics_c: dict, metrics_e: dict, algo: str) -> None:
+    """The compiled runner's learner state and recorded episodes are finite and the eager run's within ``TOL``."""
     got, want = _state(compiled), _state(eager)
     assert got.keys() == want.keys() and got
     rtol, atol = TOL[algo.split("_")[0]]
@@ -118,8 +87,54 @@ def test_preset_learner_compiles_and_steps_as_eager(name, preset, algo, load_rec
         if not key.endswith(SOLVED):
             _assert_close(g, want[key], rtol, atol, key)
     assert torch.equal(compiled.ep_count, eager.ep_count)
-    for k, m in res_e.metrics.items():  # the episodes ended so far, recorded alike
+    for k, m in metrics_e.items():  # the episodes ended so far, recorded alike
         done = ~m.isnan()
-        assert torch.equal(done, ~res_c.metrics[k].isnan()), k
+        assert torch.equal(done, ~metrics_c[k].isnan()), k
         if done.any():
-            _assert_close(res_c.metrics[k][done], m[done], rtol, atol, k)
+            _assert_close(metrics_c[k][done], m[done], rtol, atol, k)
+
+
+@pytest.mark.parametrize("name, preset, algo", CASES)
+def test_preset_learner_compiles_and_steps_as_eager(name, preset, algo, load_recipe):
+    recipe = load_recipe(name)
+    fuse = FUSE[name](recipe, algo)
+    compiled = _build(recipe, name, preset, algo, compile=True)
+    eager = _build(recipe, name, preset, algo, compile=False)
+    assert compiled.compiled and compiled.fuse == fuse and not eager.compiled and eager.fuse == 1
+    steps = CALLS * fuse
+    counters.clear()
+    res_c = compiled.run(until_step=steps)
+    # one graph, no break back to eager (a break runs part of the step uncompiled, silently)
+    assert counters["stats"]["unique_graphs"] == 1 and not counters["graph_break"]
+    res_e = eager.run(until_step=steps)
+    assert res_c.steps == res_e.steps == steps
+    _assert_as_eager(compiled, eager, res_c.metrics, res_e.metrics, algo)
+
+
+STEP1_STEPS = 16
+"""Eager step-1 NAC steps before the transfer: the LSTD-Q statistics step 2 starts from are a few transitions'."""
+
+
+def test_two_step_step2_learner_compiles_and_steps_as_eager(load_recipe):
+    """6.4's step 2 (library preset): step 1's NAC learner, stepped a little, copied onto the "real" vehicles by the
+    recipe's ``real_vehicles`` and run by its ``step2_long_runs`` (the runner's default fuse, 1: the mission's turn
+    is a callback after every step), compiled against eager."""
+    ts = load_recipe("two_step")
+    args = _args(ts, "two_step", "library", compile=False)
+    step1 = ts.make_runner(args, "nac", ts.make_env(args, "nac"), fuse=1)
+    step1.run(until_step=STEP1_STEPS)
+    nac_state = {d: L.loss.state_dict() for d, L in zip(ts.DOFS, step1.learners)} | {"best": RUNS - 1}
+    runners = {}
+    for compile in (True, False):
+        env, learners = ts.real_vehicles(args, nac_state, observation=args.observation)
+        for d, L in zip(ts.DOFS, learners):  # every vehicle starts from the chosen step-1 run's gains
+            K = nac_state[d]["actor_network.policy.mean.K"][RUNS - 1]
+            assert torch.equal(L.actor.policy.mean.K.detach(), K.expand_as(L.actor.policy.mean.K))
+        counters.clear()
+        runners[compile], _ = ts.step2_long_runs(args, env, learners, compile=compile, until_step=CALLS)
+        if compile:  # one graph, no break back to eager
+            assert counters["stats"]["unique_graphs"] == 1 and not counters["graph_break"]
+    compiled, eager = runners[True], runners[False]
+    assert compiled.compiled and not eager.compiled and compiled.fuse == eager.fuse == 1
+    assert compiled.step_count == eager.step_count == CALLS
+    _assert_as_eager(compiled, eager, compiled.metrics, eager.metrics, "nac")
