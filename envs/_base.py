@@ -190,31 +190,61 @@ def _fold_stack_unbind(graph_module: torch.fx.GraphModule) -> None:
     graph_module.recompile()
 
 
+def _inline_scalar_constants(graph_module: torch.fx.GraphModule) -> None:
+    """Replace each 0-d tensor constant of a traced aten graph (a ``get_attr`` of a captured scalar tensor, e.g. a
+    module's 0-d buffer) by an ``aten.full([], value)`` node of its dtype and device (exact: the same value).
+    Inductor lowers such a constant to a bare ``Constant``, which its view lowerings (``unsqueeze``, ``expand``,
+    ...) cannot take (``'Constant' object has no attribute 'data'``); a ``full`` is an ordinary tensor to them
+    and still a constant in the kernels."""
+    graph = graph_module.graph
+    for node in list(graph.nodes):
+        if node.op != "get_attr":
+            continue
+        value = getattr(graph_module, node.target, None)
+        if not isinstance(value, torch.Tensor) or value.dim() != 0:
+            continue
+        with graph.inserting_before(node):
+            full = graph.call_function(
+                torch.ops.aten.full.default,
+                ([], value.item()),
+                {"dtype": value.dtype, "device": value.device, "pin_memory": False},
+            )
+        full.meta = dict(node.meta)
+        node.replace_all_uses_with(full)
+        graph.erase_node(node)
+    graph.lint()
+    graph_module.recompile()
+
+
 def compile_tensor_fn(fn, args, what: str = "compile_tensor_fn"):
     """``fn`` (plain tensors in, a tuple of tensors out, no Python branch on the data) compiled for the dtypes,
-    shapes and strides of ``args``: traced to one aten graph (``make_fx``), the stacks the graph unbinds again
-    folded away (``_fold_stack_unbind``), traced again functionalised (in-place ops become out-of-place ones)
-    through inductor's decompositions, as AOTAutograd would hand it over, and compiled by inductor's graph
-    compiler (``compile_fx_inner``) with its C++ wrapper. The result is called without dynamo's per-call frame
-    and guards or AOTAutograd's runtime wrappers (what a step at N = 1024 cannot afford; there is no autograd
-    for them to handle): the caller keeps the inputs' dtypes, shapes and layouts (the compiled code checks the
-    shapes and strides and raises otherwise). Falls back, with a warning starting with ``what``, to
-    ``torch.compile`` (same graph, same numbers, a slower call) if this torch cannot do it (``compile_fx_inner``
-    and ``make_fx(_allow_non_fake_inputs=True)`` are private)."""
+    shapes and strides of ``args``: traced to one aten graph (``make_fx``, with ``torch.compiler.is_compiling()``
+    true as under ``torch.compile``, so that the eager-only input checks such as ``check_finite`` skip), the stacks
+    the graph unbinds again folded away (``_fold_stack_unbind``), traced again functionalised (in-place ops become
+    out-of-place ones) through inductor's decompositions, as AOTAutograd would hand it over, its 0-d constants made
+    ``full`` nodes (``_inline_scalar_constants``), and compiled by inductor's graph compiler (``compile_fx_inner``)
+    with its C++ wrapper. The result is called without dynamo's per-call frame and guards or AOTAutograd's runtime
+    wrappers (what a step at N = 1024 cannot afford; there is no autograd for them to handle): the caller keeps the
+    inputs' dtypes, shapes and layouts (the compiled code checks the shapes and strides and raises otherwise). Falls
+    back, with a warning starting with ``what``, to ``torch.compile`` (same graph, same numbers, a slower call) if
+    this torch cannot do it (``compile_fx_inner``, ``make_fx(_allow_non_fake_inputs=True)`` and the compile-session
+    flag are private)."""
     try:
         from torch._inductor import config as inductor_config
         from torch._inductor.compile_fx import compile_fx_inner
         from torch._inductor.decomposition import select_decomp_table
         from torch.fx.experimental.proxy_tensor import make_fx
 
-        graph = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
-        _fold_stack_unbind(graph)
-        graph = make_fx(
-            torch.func.functionalize(graph, remove="mutations"),
-            decomposition_table=select_decomp_table(),
-            tracing_mode="fake",
-            _allow_non_fake_inputs=True,
-        )(*args)
+        with torch.compiler._compile_session_context():  # is_compiling(): the eager-only checks skip (as traced)
+            graph = make_fx(fn, tracing_mode="fake", _allow_non_fake_inputs=True)(*args)
+            _fold_stack_unbind(graph)
+            graph = make_fx(
+                torch.func.functionalize(graph, remove="mutations"),
+                decomposition_table=select_decomp_table(),
+                tracing_mode="fake",
+                _allow_non_fake_inputs=True,
+            )(*args)
+        _inline_scalar_constants(graph)
         with inductor_config.patch(cpp_wrapper=True):
             compiled = compile_fx_inner(graph, list(args), cpp_wrapper=True, is_inference=True)
         return lambda *a: compiled(list(a))

@@ -363,7 +363,8 @@ def step2_long_runs(args: Args, env: CableTrackingEnv, learners: list[Learner], 
     vision = env.observation_mode == "vision"
     metrics = DOF_METRICS | TRUE_METRICS | {"steps": STEPS} | ({"detected": "cable_detected"} if vision else {})
     kw = dict(runs=args.real_runs, seed=args.seed + 7, metrics=metrics, action_keys=ACTION_KEYS)
-    return long_runs(env, learners, **{**kw, "compile": args.compile and not vision, **options})
+    kw["compile"] = args.compile and not vision  # the vision system (OpenCV) runs eagerly
+    return long_runs(env, learners, **{**kw, **options})
 
 
 def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
@@ -378,7 +379,7 @@ def real_learning(args: Args, nac_state: dict, out: Path) -> dict:
     def altitude(runs_done):  # 1.2 m during runs altitude_up_run .. altitude_down_run - 1 (fig. 55)
         return torch.where((runs_done >= args.altitude_up_run) & (runs_done < args.altitude_down_run), 1.2, 0.8)
 
-    runner, traces = step2_long_runs(  # the vision system (OpenCV) runs eagerly
+    runner, traces = step2_long_runs(
         args,
         env,
         learners,

@@ -289,3 +289,52 @@ def test_compile_tensor_fn_takes_in_place_ops_and_constants():
     for got, want in zip(compile_tensor_fn(fn, (x, i), "compile_step")(x, i), fn(x, i)):
         torch.testing.assert_close(got, want, rtol=1e-15, atol=0)
     assert torch.equal(x, before)
+
+
+def test_compile_tensor_fn_takes_scalar_constants_through_views_and_eager_only_checks():
+    """A captured 0-d constant reshaped by a view op (inductor lowers a 0-d ``get_attr`` to a bare ``Constant``,
+    which its view lowerings cannot take: ``_inline_scalar_constants`` makes it a ``full``) and an eager-only input
+    check (``check_finite``, a host read: skipped while tracing, as under ``torch.compile``) compile directly and
+    give the eager values; the eager function still raises on a NaN."""
+    from auv_torchrl.checks import check_finite
+    from auv_torchrl.envs._base import compile_tensor_fn
+
+    scale = torch.tensor(55.0, dtype=torch.float64)
+
+    def fn(x):
+        check_finite(x=x)
+        return (x * scale.unsqueeze(-1).expand(x.shape[-1]) + scale,)
+
+    x = torch.randn(4, 3, dtype=torch.float64)
+    torch.testing.assert_close(compile_tensor_fn(fn, (x,), "compile_step")(x)[0], fn(x)[0], rtol=1e-15, atol=0)
+    with pytest.raises(ValueError, match="x: contains NaN"):
+        fn(torch.full((4, 3), float("nan"), dtype=torch.float64))
+
+
+def test_compile_tensor_fn_compiles_the_cable_env_transition_directly():
+    """The cable-tracking env's transition (the Ictineu model, camera and discrete reward of 6.2.1) as one tensor
+    function compiles on the direct path (no fallback warning: the module's filter makes it an error) and gives the
+    eager transition's next state within float32 rounding (flags and counts exactly)."""
+    from tensordict import TensorDict
+
+    from auv_torchrl.envs._base import compile_tensor_fn
+    from auv_torchrl.envs.cable_tracking import CableTrackingEnv
+    from auv_torchrl.envs.cable_tracking.env import START_UNIFORMS
+
+    n = 4
+    env = CableTrackingEnv(batch_size=(n,), seed=0, reward="discrete")
+    keys = env.state_keys
+    td = env.start_states(torch.rand(n, START_UNIFORMS, generator=torch.Generator().manual_seed(0)))
+    action = torch.rand(n, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    args = (action, *[td.get(k).clone() for k in keys])
+
+    def step(a, *state):
+        return tuple(env.transition(TensorDict(dict(zip(keys, state)), batch_size=(n,)).set("action", a)).values())
+
+    got, want = compile_tensor_fn(step, args, "compile_step")(*args), step(*args)
+    assert len(got) == len(want) > len(keys)
+    for g, w in zip(got, want):
+        if w.is_floating_point():
+            torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+        else:
+            assert torch.equal(g, w)
