@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from auv_torchrl.training.cli import select_preset
 
@@ -105,3 +106,21 @@ def test_the_thesis_preset_runs_gpomdp_without_the_variant(tmp_path, load_recipe
     md = (tmp_path / "report.md").read_text()
     assert summary["preset"] == "thesis" and "Preset: thesis (the thesis's settings). Ran" in md
     assert "reward baseline b" not in md and "inputs scaled" not in md and "alpha 0.1," in md
+
+
+def test_builders_give_each_learner_its_env_and_refuse_another(load_recipe):
+    """``make_env``: GPOMDP's ANN sees the scaled state in the library preset, QL's grid the raw one (6.1.2);
+    ``make_runner`` refuses an env whose observation is not the learner's, and an unknown name."""
+    mc = load_recipe("mountain_car")
+    args = select_preset(mc.Args(runs=2, ql_runs=2, ql_envs=2, compile=False), mc.PRESETS)
+    assert args.scaled_inputs
+    assert mc.make_env(args, "gpomdp").observation_mode == "scaled"
+    assert mc.make_env(args, "qlearning").observation_mode == "raw"
+    runner = mc.make_runner(args, "qlearning", mc.make_env(args, "qlearning"))
+    assert (runner.runs, runner.envs, runner.fuse) == (2, 2, mc.QL_FUSE)
+    with pytest.raises(ValueError, match="env: gpomdp .* scaled"):
+        mc.make_runner(args, "gpomdp", mc.make_env(args, "qlearning"))
+    with pytest.raises(ValueError, match="name"):
+        mc.make_env(args, "sarsa")
+    with pytest.raises(ValueError, match="name"):
+        mc.learner(args, "sarsa")

@@ -131,3 +131,16 @@ def test_altitude_sweep_turns_between_runs(tmp_path, load_recipe):
     args.sweep_runs, args.sweep_altitudes, args.real_max_steps = 3, "0.8", 1500
     steps, half_width = ts.altitude_sweep(args, nac)[0.8]["steps"]
     assert steps < args.real_max_steps and half_width < 0.1 * steps  # all runs alike: none lost at its start
+
+
+def test_step2_learner_needs_step1_state_and_step2_has_no_batched_runner(load_recipe):
+    """Step 2's learner starts from step 1's NAC learner (6.4.1): without its state it raises; step 2 runs through
+    ``step2_long_runs``, so ``make_runner`` and ``make_env`` refuse its name."""
+    ts = load_recipe("two_step")
+    args = ts.Args(runs=2, tests=2)
+    with pytest.raises(ValueError, match="nac_state"):
+        ts.learner(args, ts.STEP2)
+    with pytest.raises(ValueError, match="step2_long_runs"):
+        ts.make_runner(args, ts.STEP2, ts.make_env(args, "nac"))
+    with pytest.raises(ValueError, match="real_env"):
+        ts.make_env(args, ts.STEP2)
