@@ -212,9 +212,11 @@ def learner(args: Args, name: str, env: CartPoleEnv | None = None) -> Learner:
 
 def make_runner(args: Args, name: str, env: CartPoleEnv, **options) -> BatchedRunner:
     """The batched runner of learner ``name`` on ``env`` as the recipe steps it (``FUSE`` steps per compiled call,
-    a while_loop); ``options`` override the runner's arguments."""
+    a while_loop); ``options`` override the runner's arguments (``fuse=None``: ``FUSE``)."""
     kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile)
-    return BatchedRunner(env, learner(args, name, env), **{**kw, "fuse": FUSE, "loop": True, **options})
+    options = {**kw, "loop": True, **options}
+    options["fuse"] = FUSE if options.get("fuse") is None else options["fuse"]
+    return BatchedRunner(env, learner(args, name, env), **options)
 
 
 def main(args: Args) -> dict:

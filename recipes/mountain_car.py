@@ -181,7 +181,7 @@ def learner(args: Args, name: str, env: MountainCarEnv | None = None) -> Learner
 def make_runner(args: Args, name: str, env: MountainCarEnv, **options) -> BatchedRunner:
     """The batched runner of learner ``name`` on ``env`` (``make_env(args, name)``'s observation) as the recipe steps
     it: GPOMDP's ``args.runs`` runs, QL's ``args.ql_runs`` runs with ``args.ql_envs`` envs feeding each run's table;
-    ``options`` override the runner's arguments."""
+    ``options`` override the runner's arguments (``fuse=None``: ``GPOMDP_FUSE`` / ``QL_FUSE``)."""
     model = learner(args, name, env)
     want = make_env(args, name).observation_mode
     if env.observation_mode != want:
@@ -189,12 +189,12 @@ def make_runner(args: Args, name: str, env: MountainCarEnv, **options) -> Batche
             f"env: {name} at these args observes the {want} state, got an env observing {env.observation_mode!r}"
         )
     if name == "gpomdp":
-        kw = dict(runs=args.runs, episodes=args.episodes, fuse=GPOMDP_FUSE)
+        kw, fuse = dict(runs=args.runs, episodes=args.episodes), GPOMDP_FUSE
     else:
-        kw = dict(runs=args.ql_runs, envs=args.ql_envs, episodes=args.ql_episodes, block=128, fuse=QL_FUSE)
-    return BatchedRunner(
-        env, model, **{**kw, "seed": args.seed, "metrics": "steps", "compile": args.compile, **options}
-    )
+        kw, fuse = dict(runs=args.ql_runs, envs=args.ql_envs, episodes=args.ql_episodes, block=128), QL_FUSE
+    options = {**kw, "seed": args.seed, "metrics": "steps", "compile": args.compile, **options}
+    options["fuse"] = fuse if options.get("fuse") is None else options["fuse"]
+    return BatchedRunner(env, model, **options)
 
 
 def main(args: Args) -> dict:
