@@ -1,12 +1,13 @@
-"""One fused CPU op for the Sherman-Morrison LSTD-Q(lambda) transition (thesis 2.8.4, Algorithm 10, eqs. 2.50-2.51).
+"""One fused CPU op for the Sherman-Morrison LSTD-Q(lambda) solve (thesis 2.8.4, Algorithm 10, eqs. 2.50-2.51).
 
 ``torch.ops.auv_torchrl.lstdq_sm_step`` does, per run and in one pass over its D x D matrices (in L1), what
-``LSTDQ(solver="sherman_morrison", kernel="torch")`` does with ~20 batched torch ops: the trace z <- lmbda z + phi_hat
-(z = 0 at an episode start), A <- A + z d^T, b <- b + z r, the Sherman-Morrison update of A^-1 with its tiny-
-denominator test, and tau = A^-1 b with one step of iterative refinement and the drift test. The op is
-functional (it returns the new z, A, b, A_inv, inv_ok with tau and good: torch 2.13 cannot functionalise a mutating
-custom op inside a ``while_loop`` body); ``lstdq_sm_step`` below copies the new state into the old tensors. The
-refactorisation branch and the angle gate stay in torch.
+``LSTDQ(solver="sherman_morrison", kernel="torch")`` does with ~15 batched torch ops: from A and A^-1 before the
+transition and its accumulated z, d, b, the Sherman-Morrison update of A^-1 for A + z d^T with its tiny-
+denominator test, and tau = (A + z d^T)^-1 b with one step of iterative refinement and the drift test. It returns
+vectors only (u, v with (A + z d^T)^-1 = A^-1 - u v^T, tau, good): the new matrices stay in L1, and the caller
+writes A and A^-1 itself in the pass that forgets them (eq. 2.53) and merges a refactorised inverse, so no D x D
+output is allocated and copied per step. The op is functional (torch 2.13 cannot functionalise a mutating custom
+op inside a ``while_loop`` body). The trace and b, the refactorisation branch and the angle gate stay in torch.
 
 The op is C++ (float64, CPU), built on first use by ``torch.utils.cpp_extension.load`` into the torch extensions
 directory (cached there; rebuilt only when the source changes) and registered with ``torch.library`` (schema and CPU
@@ -82,22 +83,18 @@ inline void matvec(double* __restrict__ y, const double* M, const double* MT, co
 }
 
 template <int64_t DD>
-void runs(int64_t N, int64_t Drt, const double* pz, const double* pA, const double* pb, const double* pAi,
-          const double* pph, const double* pd, const double* pr, const bool* pok, const bool* pst, double* qz,
-          double* qA, double* qb, double* qAi, double* ptau, bool* qok, bool* pgood, double lmbda, double rtol,
-          double drift) {
+void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const bool* pok, const double* pz,
+          const double* pd, const double* pb, double* pvec, bool* pgood, double rtol, double drift) {
   const int64_t D = DD ? DD : Drt;
   constexpr bool rows = DD > 0 && DD % 4 == 0;  // row-major products; else through the transposes AT, AiT
-  std::vector<double> work(2 * D * D + 5 * D);
-  double *AT = work.data(), *AiT = AT + D * D, *u = AiT + D * D, *v = u + D, *res = v + D, *delta = res + D;
-  double* Az = delta + D;
+  std::vector<double> work(4 * D * D + 2 * D);
+  double *An = work.data(), *Ai = An + D * D, *AT = Ai + D * D, *AiT = AT + D * D, *res = AiT + D * D;
+  double* Az = res + D;
   for (int64_t n = 0; n < N; ++n) {
-    const double *zo = pz + n * D, *Ao = pA + n * D * D, *bo = pb + n * D, *Aio = pAi + n * D * D;
-    const double *phn = pph + n * D, *dn = pd + n * D;
-    double *zn = qz + n * D, *An = qA + n * D * D, *bn = qb + n * D, *Ai = qAi + n * D * D, *t = ptau + n * D;
-    const double r = pr[n];
-    // eqs. 2.50-2.51: z <- lmbda z + phi_hat (0 at a start), A <- A + z d^T (and its transpose), b <- b + z r
-    for (int64_t i = 0; i < D; ++i) zn[i] = (pst[n] ? 0.0 : zo[i] * lmbda) + phn[i];
+    const double *Ao = pA + n * D * D, *Aio = pAi + n * D * D, *zn = pz + n * D, *dn = pd + n * D;
+    const double* bn = pb + n * D;
+    double *u = pvec + 3 * n * D, *v = u + D, *t = v + D;
+    // eq. 2.51's A + z d^T (and its transpose), in L1 only: the caller accumulates A itself
     for (int64_t i = 0; i < D; ++i) {
       const double zi = zn[i];
       for (int64_t j = 0; j < D; ++j) {
@@ -105,7 +102,6 @@ void runs(int64_t N, int64_t Drt, const double* pz, const double* pA, const doub
         An[i * D + j] = a;
         if constexpr (!rows) AT[j * D + i] = a;
       }
-      bn[i] = bo[i] + zi * r;
     }
     if constexpr (!rows)
       for (int64_t i = 0; i < D; ++i)
@@ -128,11 +124,11 @@ void runs(int64_t N, int64_t Drt, const double* pz, const double* pA, const doub
 #pragma omp simd
         for (int64_t i = 0; i < D; ++i) AiT[j * D + i] -= u[i] * v[j];  // the same numbers, transposed
       }
-    qok[n] = ok;
     // tau = A^-1 b, refined once: tau += A^-1 (b - A tau); good = ok, finite, |correction| <= drift |tau|
     matvec<DD>(t, Ai, AiT, bn, D);
     matvec<DD>(Az, An, AT, t, D);
     for (int64_t i = 0; i < D; ++i) res[i] = bn[i] - Az[i];
+    double* delta = Az;  // (Az is read)
     matvec<DD>(delta, Ai, AiT, res, D);
     bool finite = true;
     double dn2 = 0.0, tn2 = 0.0;
@@ -152,52 +148,43 @@ void check(const at::Tensor& t, const char* name, at::ScalarType dtype, int64_t 
   TORCH_CHECK_VALUE(t.numel() == numel, name, ": expected ", numel, " elements, got shape ", t.sizes());
 }
 
-using T = at::Tensor;
-std::tuple<T, T, T, T, T, T, T> lstdq_sm_step(
-    const at::Tensor& z, const at::Tensor& A, const at::Tensor& b, const at::Tensor& A_inv, const at::Tensor& inv_ok,
-    const at::Tensor& phi_hat, const at::Tensor& d, const at::Tensor& reward, const at::Tensor& start,
-    double lmbda, double rtol, double drift) {
+std::tuple<at::Tensor, at::Tensor> lstdq_sm_step(const at::Tensor& A, const at::Tensor& A_inv,
+                                                 const at::Tensor& inv_ok, const at::Tensor& z, const at::Tensor& d,
+                                                 const at::Tensor& b, double rtol, double drift) {
   TORCH_CHECK_VALUE(z.dim() >= 1, "z: expected [*B, D], got shape ", z.sizes());
   const int64_t D = z.size(-1), N = D ? z.numel() / D : 0;
-  check(z, "z", at::kDouble, N * D);
   check(A, "A", at::kDouble, N * D * D);
-  check(b, "b", at::kDouble, N * D);
   check(A_inv, "A_inv", at::kDouble, N * D * D);
   check(inv_ok, "inv_ok", at::kBool, N);
-  check(phi_hat, "phi_hat", at::kDouble, N * D);
+  check(z, "z", at::kDouble, N * D);
   check(d, "d", at::kDouble, N * D);
-  check(reward, "reward", at::kDouble, N);
-  check(start, "start", at::kBool, N);
-  const at::Tensor zc = z.contiguous(), Ac = A.contiguous(), bc = b.contiguous(), Aic = A_inv.contiguous();
-  const at::Tensor okc = inv_ok.contiguous(), ph = phi_hat.contiguous(), dd = d.contiguous();
-  const at::Tensor rw = reward.contiguous(), st = start.contiguous();
-  at::Tensor z1 = at::empty(z.sizes(), z.options()), A1 = at::empty(A.sizes(), A.options());
-  at::Tensor b1 = at::empty(b.sizes(), b.options()), Ai1 = at::empty(A_inv.sizes(), A_inv.options());
-  at::Tensor ok1 = at::empty(inv_ok.sizes(), inv_ok.options()), tau = at::empty(b.sizes(), b.options());
-  at::Tensor good = at::empty(inv_ok.sizes(), inv_ok.options());
-  const double *pz = zc.data_ptr<double>(), *pA = Ac.data_ptr<double>(), *pb = bc.data_ptr<double>();
-  const double *pAi = Aic.data_ptr<double>(), *pph = ph.data_ptr<double>(), *pd = dd.data_ptr<double>();
-  const double* pr = rw.data_ptr<double>();
-  const bool *pok = okc.data_ptr<bool>(), *pst = st.data_ptr<bool>();
-  double *qz = z1.data_ptr<double>(), *qA = A1.data_ptr<double>(), *qb = b1.data_ptr<double>();
-  double *qAi = Ai1.data_ptr<double>(), *ptau = tau.data_ptr<double>();
-  bool *qok = ok1.data_ptr<bool>(), *pgood = good.data_ptr<bool>();
-#define RUNS(DD) \
-  runs<DD>(N, D, pz, pA, pb, pAi, pph, pd, pr, pok, pst, qz, qA, qb, qAi, ptau, qok, pgood, lmbda, rtol, drift)
+  check(b, "b", at::kDouble, N * D);
+  const at::Tensor Ac = A.contiguous(), Aic = A_inv.contiguous(), okc = inv_ok.contiguous();
+  const at::Tensor zc = z.contiguous(), dc = d.contiguous(), bc = b.contiguous();
+  std::vector<int64_t> shape(z.sizes().begin(), z.sizes().end() - 1);
+  const std::vector<int64_t> flags(shape);
+  shape.push_back(3);
+  shape.push_back(D);
+  at::Tensor vec = at::empty(shape, z.options()), good = at::empty(flags, inv_ok.options());
+  const double *pA = Ac.data_ptr<double>(), *pAi = Aic.data_ptr<double>(), *pz = zc.data_ptr<double>();
+  const double *pd = dc.data_ptr<double>(), *pb = bc.data_ptr<double>();
+  const bool* pok = okc.data_ptr<bool>();
+  double* pvec = vec.data_ptr<double>();
+  bool* pgood = good.data_ptr<bool>();
+#define RUNS(DD) runs<DD>(N, D, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift)
   switch (D) {  // the cart-pole's sizes unrolled, any other D at run time
     case 16: RUNS(16); break;
     case 15: RUNS(15); break;
     default: RUNS(0);
   }
-  return {z1, A1, b1, Ai1, ok1, tau, good};
+  return {vec, good};
 }
 
 }  // namespace
 
 TORCH_LIBRARY(auv_torchrl, m) {
-  m.def("lstdq_sm_step(Tensor z, Tensor A, Tensor b, Tensor A_inv, Tensor inv_ok, Tensor phi_hat, Tensor d, "
-        "Tensor reward, Tensor start, float lmbda, float rtol, float drift) "
-        "-> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
+  m.def("lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, Tensor z, Tensor d, Tensor b, float rtol, "
+        "float drift) -> (Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(auv_torchrl, CPU, m) { m.impl("lstdq_sm_step", &lstdq_sm_step); }
@@ -253,26 +240,26 @@ def _ninja_on_path() -> None:
 _FAKE: list = []  # the fake impl, registered once per process
 
 
-def _fake(z, A, b, A_inv, inv_ok, phi_hat, d, reward, start, lmbda, rtol, drift):
-    """Shapes and dtypes of the op's outputs (new z, A, b, A_inv, inv_ok, then tau like b, good like inv_ok)."""
-    return tuple(x.new_empty(x.shape) for x in (z, A, b, A_inv, inv_ok, b, inv_ok))
+def _fake(A, A_inv, inv_ok, z, d, b, rtol, drift):
+    """Shapes and dtypes of the op's outputs: the vectors ``[*B, 3, D]`` (u, v, tau) and good ``[*B]``."""
+    return z.new_empty(*z.shape[:-1], 3, z.shape[-1]), inv_ok.new_empty(inv_ok.shape)
 
 
-def lstdq_sm_step(z, A, b, A_inv, inv_ok, phi_hat, d, reward, start, lmbda, rtol, drift):
-    """The fused transition (see the module docstring): z, A, b, A_inv ``[*B, D(, D)]`` float64 and inv_ok ``[*B]``
-    bool are updated in place; phi_hat, d ``[*B, D]``, reward ``[*B]`` float64, start ``[*B]`` bool. Returns
-    (tau ``[*B, D]``, good ``[*B]``). Checks shapes and dtypes (naming the argument) before calling the op."""
+def lstdq_sm_step(A, A_inv, inv_ok, z, d, b, rtol, drift):
+    """The fused Sherman-Morrison solve (see the module docstring) of one transition per run: A, A_inv
+    ``[*B, D, D]`` float64 before the transition's rank-one update, inv_ok ``[*B]`` bool, and the transition's
+    accumulated z, d = phi_hat - gamma phi_tilde and b ``[*B, D]`` float64. Returns (u = A^-1 z, v = A^-T d /
+    (1 + d^T A^-1 z), tau, good), so that (A + z d^T)^-1 = A^-1 - u v^T where the update is valid: the caller
+    writes both matrices (fused with the forgetting and the merge of a refactorised inverse, no copy of the op's).
+    Checks shapes and dtypes (naming the argument) before calling the op."""
     B, D = z.shape[:-1], z.shape[-1]
     for name, x, dtype, shape in (
-        ("z", z, torch.float64, (*B, D)),
         ("A", A, torch.float64, (*B, D, D)),
-        ("b", b, torch.float64, (*B, D)),
         ("A_inv", A_inv, torch.float64, (*B, D, D)),
         ("inv_ok", inv_ok, torch.bool, B),
-        ("phi_hat", phi_hat, torch.float64, (*B, D)),
+        ("z", z, torch.float64, (*B, D)),
         ("d", d, torch.float64, (*B, D)),
-        ("reward", reward, torch.float64, B),
-        ("start", start, torch.bool, B),
+        ("b", b, torch.float64, (*B, D)),
     ):
         if not isinstance(x, torch.Tensor):
             raise TypeError(f"{name}: expected a tensor, got {type(x).__name__}")
@@ -282,9 +269,6 @@ def lstdq_sm_step(z, A, b, A_inv, inv_ok, phi_hat, d, reward, start, lmbda, rtol
             raise ValueError(f"{name}: expected shape {list(shape)}, got {list(x.shape)}")
         if x.device.type != "cpu":
             raise ValueError(f"{name}: the fused kernel is CPU only, got a tensor on {x.device}")
-    *new, tau, good = torch.ops.auv_torchrl.lstdq_sm_step(
-        z, A, b, A_inv, inv_ok, phi_hat, d, reward, start, float(lmbda), float(rtol), float(drift)
-    )
-    for old, x in zip((z, A, b, A_inv, inv_ok), new):
-        old.copy_(x)
-    return tau, good
+    vec, good = torch.ops.auv_torchrl.lstdq_sm_step(A, A_inv, inv_ok, z, d, b, float(rtol), float(drift))
+    u, v, tau = vec.unbind(-2)
+    return u, v, tau, good

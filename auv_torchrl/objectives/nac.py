@@ -23,10 +23,10 @@ MAINTAIN_EVERY = 1000
 """``NACLoss``'s default ``maintain_every``: transitions between refactorisations of the Sherman-Morrison inverse."""
 
 
-def _kept(A, b, inv, tau, good, keep):
-    """``LSTDQ._solve_inverse``'s branch when every run keeps its inverse: no fresh inverse (an unread placeholder;
+def _kept(A, b, tau, good, keep, *rank_one):
+    """``LSTDQ._settle``'s branch when every run keeps its inverse: no fresh inverse (an unread placeholder;
     ``torch.cond`` wants outputs that alias no input)."""
-    return torch.empty_like(inv), good.clone(), tau.clone()
+    return torch.empty_like(A), good.clone(), tau.clone()
 
 
 def _matvec(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -85,10 +85,12 @@ class LSTDQ(nn.Module):
       ``refactorise()``) are in the state_dict; a checkpoint of another solver loads (the inverse is then
       rebuilt from A at the next solve), and this one's loads into another solver.
 
-    ``kernel`` (``"sherman_morrison"`` only): how ``step`` does the O(D^2) part of a transition (the accumulation of
-    z, A, b, the rank-one update of A^-1 with its denominator test, the refined tau with its drift test).
-    ``"fused"`` (the default where it applies: float64 statistics on the CPU): one C++ op, ``_lstdq_kernel``, that
-    does it per run in one pass; ``"torch"``: the same arithmetic as batched torch ops (the reference; always used
+    ``kernel`` (``"sherman_morrison"`` only): how ``step`` does the O(D^2) part of a transition (the rank-one update
+    of A^-1 with its denominator test, the refined tau with its drift test). ``"fused"`` (the default where it
+    applies: float64 statistics on the CPU): one C++ op, ``_lstdq_kernel``, that does it per run in one pass and
+    returns vectors only (u, v of the update A^-1 - u v^T, tau, good); z, b and A are accumulated by the same torch
+    ops as ``"torch"``'s, and A, A^-1 are written once per step, in the pass that also forgets them (2.53) and
+    merges a refactorised inverse. ``"torch"``: the same arithmetic as batched torch ops (the reference; always used
     by ``accumulate`` and ``solve`` called apart, and on other devices). Both take the same decisions and agree to
     rounding (the reductions' summation order). Where the op cannot be built (no C++ compiler) ``"fused"`` warns
     once and is ``"torch"``.
@@ -222,11 +224,19 @@ class LSTDQ(nn.Module):
         """Eqs. 2.49-2.51 for one transition per run: phi, phi_next ``[*B, n_critic]``, score ``[*B, n_actor]``,
         reward ``[*B]``, terminal and start ``[*B]`` bool; noise ``[*B, n_noise]`` (only with ``n_noise``)."""
         phi_hat, d, reward = self._features(phi, phi_next, score, reward, terminal, noise)
-        self.z.mul_(self.lmbda).masked_fill_(start.unsqueeze(-1), 0.0).add_(phi_hat)
-        self.A.add_(self.z.unsqueeze(-1) * d.unsqueeze(-2))
-        self.b.add_(self.z * reward.unsqueeze(-1))
+        self._trace(phi_hat, reward, start)
+        self._add_to_A(d)
         if self.solver == SHERMAN_MORRISON:
             self._rank_one(self.z.to(torch.float64), d.to(torch.float64))
+
+    def _trace(self, phi_hat, reward, start) -> None:
+        """Eqs. 2.50-2.51's z <- lmbda z + phi_hat (z = 0 at an episode start) and b <- b + z r."""
+        self.z.mul_(self.lmbda).masked_fill_(start.unsqueeze(-1), 0.0).add_(phi_hat)
+        self.b.add_(self.z * reward.unsqueeze(-1))
+
+    def _add_to_A(self, d) -> None:
+        """Eq. 2.51's A <- A + z d^T (z already this transition's)."""
+        self.A.add_(self.z.unsqueeze(-1) * d.unsqueeze(-2))
 
     def _features(self, phi, phi_next, score, reward, terminal, noise):
         """(phi_hat, d = phi_hat - gamma phi_tilde, reward) in the statistics' dtype (eqs. 2.49-2.50), the inputs
@@ -271,16 +281,22 @@ class LSTDQ(nn.Module):
         good = self.inv_ok & torch.isfinite(tau).all(-1) & (delta.norm(dim=-1) <= self.sm_drift * tau.norm(dim=-1))
         return self._settle(A, b, tau, good)
 
-    def _settle(self, A, b, tau, good) -> torch.Tensor:
+    def _settle(self, A, b, tau, good, rank_one=None) -> torch.Tensor:
         """The refactorisation branch of ``_solve_inverse`` from the refined (tau, good): the runs not good, and
-        every run when the periodic refactorisation is due, get a fresh inverse (``torch.cond``); returns tau."""
-        Ai = self.A_inv
+        every run when the periodic refactorisation is due, get a fresh inverse (``torch.cond``); returns tau.
+        ``rank_one`` (z, d, u, v), the fused op's step: A is still the statistics before A <- A + z d^T (which the
+        refactorisation branch applies itself, so that A + z d^T is no buffer of its own) and the kept inverse is
+        A^-1 - u v^T, written in the same pass as the merge."""
+        Ai, extra = self.A_inv, ()
+        if rank_one is not None:
+            z, d, u, v = rank_one
+            Ai, extra = Ai - u.unsqueeze(-1) * v.unsqueeze(-2), (z, d)
         keep = good  # the runs whose inverse is kept
         if self.refactorise_every is not None:  # the periodic refactorisation, in the same branch
             due = self.since_refactorise >= self.refactorise_every
             keep = good & ~due
             self.since_refactorise.masked_fill_(due, 0)
-        operands = (A, b, Ai, tau, good, keep)
+        operands = (A, b, tau, good, keep, *extra)
         if torch.compiler.is_compiling():
             fresh, ok, tau = torch.cond(keep.all(), _kept, self._refactored, operands)
             self.A_inv.copy_(torch.where(keep[..., None, None], Ai, fresh))
@@ -289,14 +305,18 @@ class LSTDQ(nn.Module):
             self.A_inv.copy_(torch.where(keep[..., None, None], Ai, fresh))
         else:
             ok = good
+            if rank_one is not None:
+                self.A_inv.copy_(Ai)
         self.refactors.add_(~good)
         self.inv_ok.copy_(ok)
         return tau.to(self.z.dtype)
 
-    def _refactored(self, A, b, inv, tau, good, keep):
-        """(fresh A^-1, valid, tau): every run's inverse afresh from A (used where not ``keep``), the runs not
-        ``good`` with the ``"lu"`` solve's tau (0 where A is numerically singular, as there); a run refactorised
-        only because it was due keeps its refined tau."""
+    def _refactored(self, A, b, tau, good, keep, z=None, d=None):
+        """(fresh A^-1, valid, tau): every run's inverse afresh from A (A + z d^T where given: ``_settle``'s
+        ``rank_one``; used where not ``keep``), the runs not ``good`` with the ``"lu"`` solve's tau (0 where A is
+        numerically singular, as there); a run refactorised only because it was due keeps its refined tau."""
+        if z is not None:
+            A = A + z.unsqueeze(-1) * d.unsqueeze(-2)  # the same numbers as _add_to_A
         LU, pivots, row, col, nonsingular = self._factor(A)
         y, solved = self._lu_solution(LU, pivots, row, col, nonsingular, b)
         fresh, inverted = self._lu_inverse(LU, pivots, row, col, nonsingular)
@@ -367,12 +387,13 @@ class LSTDQ(nn.Module):
         """Algorithm 10's critic for one transition per run: accumulate, solve, gate. Returns v, w, angle, stepped."""
         if self._fused():
             phi_hat, d, reward = self._features(phi, phi_next, score, reward, terminal, noise)
-            tau, good = _lstdq_kernel.lstdq_sm_step(
-                self.z, self.A, self.b, self.A_inv, self.inv_ok, phi_hat, d, reward, start.bool(),
-                self.lmbda, self.sm_rtol, self.sm_drift,
-            )  # fmt: skip
+            self._trace(phi_hat, reward, start)
+            u, v, tau, good = _lstdq_kernel.lstdq_sm_step(
+                self.A, self.A_inv, self.inv_ok, self.z, d, self.b, self.sm_rtol, self.sm_drift
+            )
             self.since_refactorise.add_(1)
-            tau = self._settle(self.A, self.b, tau, good)
+            tau = self._settle(self.A, self.b, tau, good, (self.z, d, u, v))
+            self._add_to_A(d)  # after the op and the branch, which read A before it
             v, w = tau[..., : self.n_critic], tau[..., self.n_critic : self.n_critic + self.n_actor]
         else:
             self.accumulate(phi, phi_next, score, reward, terminal, start, noise)

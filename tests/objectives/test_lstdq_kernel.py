@@ -129,17 +129,18 @@ def test_compiled_fused_step_is_one_graph_and_the_eager_one():
 
 
 def op_inputs(n=4, D=5):
+    """(A, A_inv = A^-1, inv_ok, z, d, b, rtol, drift) of a well-conditioned A (the op loaded first)."""
+    assert _lstdq_kernel.available()
     g = torch.Generator().manual_seed(1)
     r = lambda *s: torch.randn(*s, dtype=torch.float64, generator=g)
     A = r(n, D, D) + 3 * torch.eye(D, dtype=torch.float64)
-    return [r(n, D), A, r(n, D), torch.linalg.inv(A), torch.ones(n, dtype=torch.bool), r(n, D), r(n, D), r(n),
-            torch.tensor([True, False, True, False][:n]), 0.8, 1e-6, 1e-4]  # fmt: skip
+    return [A, torch.linalg.inv(A), torch.ones(n, dtype=torch.bool), r(n, D), r(n, D), r(n, D), 1e-6, 1e-4]
 
 
 def test_the_op_passes_opcheck_and_its_fake_impl_has_the_real_shapes():
     """torch.library.opcheck: schema, fake impl against the real kernel, and use under torch.compile."""
-    op = torch.ops.auv_torchrl.lstdq_sm_step.default
     args = op_inputs()
+    op = torch.ops.auv_torchrl.lstdq_sm_step.default
     torch.library.opcheck(op, args)
     real = op(*args)
     from torch._subclasses.fake_tensor import FakeTensorMode
@@ -147,31 +148,38 @@ def test_the_op_passes_opcheck_and_its_fake_impl_has_the_real_shapes():
     with FakeTensorMode() as mode:
         fake = op(*[mode.from_tensor(a) if isinstance(a, torch.Tensor) else a for a in args])
     assert [(x.shape, x.dtype, x.stride()) for x in fake] == [(x.shape, x.dtype, x.stride()) for x in real]
-    assert [x.shape for x in real] == [args[i].shape for i in (0, 1, 2, 3, 4, 2, 4)]
+    assert [x.shape for x in real] == [(4, 3, 5), (4,)]
 
 
 def test_the_op_is_the_formula_on_one_transition():
-    """Against the definitions directly: z' = lmbda z + phi_hat (0 at a start), A' = A + z' d^T, b' = b + z' r,
-    A_inv' = (A_inv^-1 + z' d^T)^-1 (here A_inv = A^-1, so A'^-1), tau = A'^-1 b'."""
-    z, A, b, Ai, ok, ph, d, r, start, lmbda, rtol, drift = op_inputs()
-    z1, A1, b1, Ai1, ok1, tau, good = torch.ops.auv_torchrl.lstdq_sm_step(*op_inputs())
-    zz = torch.where(start[:, None], 0.0, lmbda * z) + ph
-    torch.testing.assert_close(z1, zz, rtol=0, atol=0)
-    torch.testing.assert_close(A1, A + zz[:, :, None] * d[:, None, :], rtol=0, atol=0)
-    torch.testing.assert_close(b1, b + zz * r[:, None], rtol=0, atol=0)
-    torch.testing.assert_close(Ai1, torch.linalg.inv(A1), rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(tau, torch.linalg.solve(A1, b1), rtol=1e-12, atol=1e-12)
-    assert bool(ok1.all()) and bool(good.all())
+    """Against the definitions directly (here A_inv = A^-1): A^-1 - u v^T = (A + z d^T)^-1, tau = (A + z d^T)^-1 b,
+    u = A^-1 z."""
+    A, Ai, ok, z, d, b, rtol, drift = op_inputs()
+    u, v, tau, good = _lstdq_kernel.lstdq_sm_step(*op_inputs())
+    A1 = A + z[:, :, None] * d[:, None, :]
+    torch.testing.assert_close(Ai - u[:, :, None] * v[:, None, :], torch.linalg.inv(A1), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(u, torch.linalg.solve(A, z), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(tau, torch.linalg.solve(A1, b), rtol=1e-12, atol=1e-12)
+    assert bool(good.all())
+
+
+def test_an_invalid_inverse_is_not_good():
+    """inv_ok False (A^-1 not valid yet) or a tiny denominator 1 + d^T A^-1 z: good is False for that run only."""
+    A, Ai, ok, z, d, b, rtol, drift = op_inputs()
+    ok[1] = False
+    d[2] = -d[2] / float(d[2] @ torch.linalg.solve(A[2], z[2]))  # d^T A^-1 z = -1: A + z d^T singular
+    *_, good = _lstdq_kernel.lstdq_sm_step(A, Ai, ok, z, d, b, rtol, drift)
+    assert good.tolist() == [True, False, False, True]
 
 
 @pytest.mark.parametrize(
     "index, bad, error, name",
     [
-        (1, lambda x: x.float(), TypeError, "A"),
-        (3, lambda x: x[:, :-1], ValueError, "A_inv"),
-        (4, lambda x: x.long(), TypeError, "inv_ok"),
-        (7, lambda x: x[:-1], ValueError, "reward"),
-        (8, lambda x: x.double(), TypeError, "start"),
+        (0, lambda x: x.float(), TypeError, "A"),
+        (1, lambda x: x[:, :-1], ValueError, "A_inv"),
+        (2, lambda x: x.long(), TypeError, "inv_ok"),
+        (4, lambda x: x[:-1], ValueError, "d"),
+        (5, lambda x: x.float(), TypeError, "b"),
     ],
 )
 def test_bad_inputs_raise_naming_the_argument(index, bad, error, name):
