@@ -363,13 +363,14 @@ class LSTDQ(nn.Module):
 
     def gate(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(angle(w, w_{t-lag}), stepped = angle <= epsilon); ``forget`` where stepped (2.53) and pushes w into
-        ``w_prev``. An all-zero w or w_{t-lag} has angle pi and never steps."""
+        ``w_prev``. An all-zero w or w_{t-lag} has angle pi and never steps. The test is cos(angle) >= cos(epsilon)
+        (acos is decreasing), so that a caller that reads only ``stepped`` (``online_gradient``) computes no acos."""
         old = self.w_prev[..., 0, :]
         nw, np_ = w.norm(dim=-1), old.norm(dim=-1)
-        cos = (w * old).sum(-1) / (nw * np_).clamp_min(torch.finfo(w.dtype).tiny)
+        cos = ((w * old).sum(-1) / (nw * np_).clamp_min(torch.finfo(w.dtype).tiny)).clamp(-1, 1)
         valid = (nw > 0) & (np_ > 0)
-        angle = torch.where(valid, cos.clamp(-1, 1).acos(), torch.full_like(cos, math.pi))
-        stepped = valid & (angle <= self.epsilon)
+        angle = torch.where(valid, cos.acos(), torch.full_like(cos, math.pi))
+        stepped = valid & (cos >= math.cos(self.epsilon))
         self.forget(stepped)
         self.w_prev.copy_(torch.cat([self.w_prev[..., 1:, :], w.unsqueeze(-2).to(self.w_prev)], -2))
         return angle, stepped
