@@ -142,6 +142,69 @@ void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const boo
   }
 }
 
+// runs(), for a row-major D (a multiple of 4), R runs at a time in lockstep: each phase of run n's transition sits
+// next to the same phase of the other R - 1 runs, so their dependency chains (the products' sums, the dot products,
+// the divisions) overlap; every run's arithmetic is the same, in the same order, as runs()'s.
+template <int64_t D, int R>
+inline void lockstep(int64_t n0, const double* pA, const double* pAi, const bool* pok, const double* pz,
+                     const double* pd, const double* pb, double* pvec, bool* pgood, double rtol, double drift) {
+  alignas(64) double An[R][D * D], Ai[R][D * D], res[R][D], Az[R][D];
+  const double *Ao[R], *Aio[R], *zn[R], *dn[R], *bn[R];
+  double *u[R], *v[R], *t[R], s[R], dv[R], dn2[R], tn2[R];
+  bool ok[R], finite[R];
+  for (int r = 0; r < R; ++r) {
+    const int64_t n = n0 + r;
+    Ao[r] = pA + n * D * D, Aio[r] = pAi + n * D * D, zn[r] = pz + n * D, dn[r] = pd + n * D, bn[r] = pb + n * D;
+    u[r] = pvec + 3 * n * D, v[r] = u[r] + D, t[r] = v[r] + D;
+  }
+  for (int r = 0; r < R; ++r)
+    for (int64_t i = 0; i < D; ++i) {
+      const double zi = zn[r][i];
+#pragma omp simd
+      for (int64_t j = 0; j < D; ++j) An[r][i * D + j] = Ao[r][i * D + j] + zi * dn[r][j];
+    }
+  for (int r = 0; r < R; ++r) matvec_rows<D>(u[r], Aio[r], zn[r]);
+  for (int r = 0; r < R; ++r) matvec_t<D>(v[r], Aio[r], dn[r], D);
+  for (int r = 0; r < R; ++r) s[r] = 0.0;
+  for (int64_t i = 0; i < D; ++i)
+    for (int r = 0; r < R; ++r) s[r] += dn[r][i] * u[r][i];
+  for (int r = 0; r < R; ++r) {
+    const double den = 1.0 + s[r];
+    ok[r] = pok[n0 + r] && std::abs(den) > rtol * (1.0 + std::abs(s[r])) && std::isfinite(den);
+    dv[r] = ok[r] ? den : 1.0;
+  }
+  for (int r = 0; r < R; ++r)
+    for (int64_t j = 0; j < D; ++j) v[r][j] /= dv[r];
+  for (int r = 0; r < R; ++r)
+    for (int64_t i = 0; i < D; ++i) {
+#pragma omp simd
+      for (int64_t j = 0; j < D; ++j) Ai[r][i * D + j] = Aio[r][i * D + j] - u[r][i] * v[r][j];
+    }
+  for (int r = 0; r < R; ++r) matvec_rows<D>(t[r], Ai[r], bn[r]);
+  for (int r = 0; r < R; ++r) matvec_rows<D>(Az[r], An[r], t[r]);
+  for (int r = 0; r < R; ++r)
+    for (int64_t i = 0; i < D; ++i) res[r][i] = bn[r][i] - Az[r][i];
+  for (int r = 0; r < R; ++r) matvec_rows<D>(Az[r], Ai[r], res[r]);  // delta, in Az (read)
+  for (int r = 0; r < R; ++r) finite[r] = true, dn2[r] = 0.0, tn2[r] = 0.0;
+  for (int64_t i = 0; i < D; ++i)
+    for (int r = 0; r < R; ++r) {
+      t[r][i] += Az[r][i];
+      finite[r] = finite[r] && std::isfinite(t[r][i]);
+      dn2[r] += Az[r][i] * Az[r][i];
+      tn2[r] += t[r][i] * t[r][i];
+    }
+  for (int r = 0; r < R; ++r) pgood[n0 + r] = ok[r] && finite[r] && std::sqrt(dn2[r]) <= drift * std::sqrt(tn2[r]);
+}
+
+template <int64_t D>
+void runs_lockstep(int64_t N, const double* pA, const double* pAi, const bool* pok, const double* pz,
+                   const double* pd, const double* pb, double* pvec, bool* pgood, double rtol, double drift) {
+  constexpr int R = 2;
+  int64_t n = 0;
+  for (; n + R <= N; n += R) lockstep<D, R>(n, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift);
+  for (; n < N; ++n) lockstep<D, 1>(n, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift);
+}
+
 void check(const at::Tensor& t, const char* name, at::ScalarType dtype, int64_t numel) {
   TORCH_CHECK_TYPE(t.scalar_type() == dtype, name, ": expected ", dtype, ", got ", t.scalar_type());
   TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": expected a CPU tensor, got ", t.device());
@@ -173,7 +236,7 @@ std::tuple<at::Tensor, at::Tensor> lstdq_sm_step(const at::Tensor& A, const at::
   bool* pgood = good.data_ptr<bool>();
 #define RUNS(DD) runs<DD>(N, D, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift)
   switch (D) {  // the cart-pole's sizes unrolled, any other D at run time
-    case 16: RUNS(16); break;
+    case 16: runs_lockstep<16>(N, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift); break;
     case 15: RUNS(15); break;
     default: RUNS(0);
   }
