@@ -151,11 +151,12 @@ def test_the_op_passes_opcheck_and_its_fake_impl_has_the_real_shapes():
     assert [x.shape for x in real] == [(4, 3, 5), (4,)]
 
 
-def test_the_op_is_the_formula_on_one_transition():
+@pytest.mark.parametrize("n, D", [(4, 5), (5, 16)])
+def test_the_op_is_the_formula_on_one_transition(n, D):
     """Against the definitions directly (here A_inv = A^-1): A^-1 - u v^T = (A + z d^T)^-1, tau = (A + z d^T)^-1 b,
-    u = A^-1 z."""
-    A, Ai, ok, z, d, b, rtol, drift = op_inputs()
-    u, v, tau, good = _lstdq_kernel.lstdq_sm_step(*op_inputs())
+    u = A^-1 z. D = 16 is the op's unrolled row-major case (runs in lockstep pairs; n odd: the last run alone)."""
+    A, Ai, ok, z, d, b, rtol, drift = op_inputs(n, D)
+    u, v, tau, good = _lstdq_kernel.lstdq_sm_step(*op_inputs(n, D))
     A1 = A + z[:, :, None] * d[:, None, :]
     torch.testing.assert_close(Ai - u[:, :, None] * v[:, None, :], torch.linalg.inv(A1), rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(u, torch.linalg.solve(A, z), rtol=1e-12, atol=1e-12)
@@ -163,9 +164,10 @@ def test_the_op_is_the_formula_on_one_transition():
     assert bool(good.all())
 
 
-def test_an_invalid_inverse_is_not_good():
+@pytest.mark.parametrize("D", [5, 16])
+def test_an_invalid_inverse_is_not_good(D):
     """inv_ok False (A^-1 not valid yet) or a tiny denominator 1 + d^T A^-1 z: good is False for that run only."""
-    A, Ai, ok, z, d, b, rtol, drift = op_inputs()
+    A, Ai, ok, z, d, b, rtol, drift = op_inputs(4, D)
     ok[1] = False
     d[2] = -d[2] / float(d[2] @ torch.linalg.solve(A[2], z[2]))  # d^T A^-1 z = -1: A + z d^T singular
     *_, good = _lstdq_kernel.lstdq_sm_step(A, Ai, ok, z, d, b, rtol, drift)
