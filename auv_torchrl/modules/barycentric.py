@@ -65,41 +65,74 @@ class BarycentricInterpolator(nn.Module):
         self.register_buffer("_strides", strides, persistent=False)
         corners = torch.cartesian_prod(*[torch.tensor([0, 1])] * self.in_features).reshape(-1, self.in_features)
         self.register_buffer("_corners", corners, persistent=False)
+        self._corner_list = corners.tolist()
+        self.register_buffer("_node_index", torch.arange(math.prod(self.grid_shape)), persistent=False)
 
     def nodes(self) -> list[torch.Tensor]:
         return [getattr(self, f"nodes_{d}") for d in range(self.in_features)]
 
     def coordinates(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Flat node indices and barycentric coordinates of the enclosing box, both ``[*x.shape[:-1], 2^N]``."""
+        flat, weight = self._corners_of(x)
+        return torch.stack(flat, -1), torch.stack(weight, -1)
+
+    def _corners_of(self, x: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """``coordinates`` as one ``[*x.shape[:-1]]`` tensor per corner of the box (in ``_corners`` order), built
+        elementwise (no reduction over the corners or axes), so that a compiled step fuses the lookup, the
+        interpolation and the score into its kernels instead of materialising each intermediate."""
         check_input(x, self.in_features, self.batch_shape)
         idx, frac = [], []
         for d, g in enumerate(self.nodes()):
             xd = x[..., d].to(g.dtype).clamp(g[0], g[-1])
-            i = (torch.searchsorted(g, xd.contiguous(), right=True) - 1).clamp_(0, g.numel() - 2)
+            i = _cell(g, xd)
             frac.append((xd - g[i]) / (g[i + 1] - g[i]))
             idx.append(i)
-        idx, frac = torch.stack(idx, -1), torch.stack(frac, -1)  # [..., N]
-        c = self._corners  # [2^N, N]
-        flat = ((idx.unsqueeze(-2) + c) * self._strides).sum(-1)  # [..., 2^N]
-        weight = torch.where(c.bool(), frac.unsqueeze(-2), 1 - frac.unsqueeze(-2)).prod(-1)
+        strides = [math.prod(self.grid_shape[d + 1 :]) for d in range(self.in_features)]
+        flat, weight = [], []
+        for corner in self._corner_list:
+            f, w = None, None
+            for d, c in enumerate(corner):
+                fd = (idx[d] + c) * strides[d]
+                wd = frac[d] if c else 1 - frac[d]
+                f, w = (fd, wd) if f is None else (f + fd, w * wd)
+            flat.append(f)
+            weight.append(w)
         return flat, weight
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        flat, weight = self.coordinates(x)
+        flat, weight = self._corners_of(x)
         nb = len(self.batch_shape)
         values = self.values.reshape(*self.batch_shape, -1, self.out_features)  # [*B, M, out]
-        extra = flat.shape[nb:]
-        index = flat.reshape(*self.batch_shape, -1, 1).expand(*self.batch_shape, -1, self.out_features)
-        picked = values.gather(nb, index).reshape(*self.batch_shape, *extra, self.out_features)
-        return (weight.unsqueeze(-1) * picked).sum(-2)
+        extra = flat[0].shape[nb:]
+        out = None
+        for f, w in zip(flat, weight):  # sum_i p(s | xi_i) V(xi_i) over the box's corners (eq. 3.6)
+            index = f.reshape(*self.batch_shape, -1, 1).expand(*self.batch_shape, -1, self.out_features)
+            term = w.unsqueeze(-1) * values.gather(nb, index).reshape(*self.batch_shape, *extra, self.out_features)
+            out = term if out is None else out + term
+        return out
 
     @torch.no_grad()
     def per_sample_grads(self, x: torch.Tensor, delta: torch.Tensor) -> dict[str, torch.Tensor]:
         """d(delta . V(x))/d values per sample: the barycentric coordinates times ``delta`` (eqs. 3.8, 3.10),
-        dense ``[*S, n_1, ..., n_N, out]``."""
-        flat, weight = self.coordinates(x)
-        S = flat.shape[:-1]
-        grads = torch.zeros(*S, math.prod(self.grid_shape), self.out_features, dtype=delta.dtype, device=delta.device)
-        index = flat.unsqueeze(-1).expand(*S, flat.shape[-1], self.out_features)
-        grads.scatter_add_(-2, index, weight.unsqueeze(-1) * delta.unsqueeze(-2))
+        dense ``[*S, n_1, ..., n_N, out]``. Built node by node from the box's 2^N (distinct) corners, one
+        comparison per corner rather than a scatter: a compiled step fuses it with the trace update."""
+        flat, weight = self._corners_of(x)
+        S = flat[0].shape
+        p = None  # [*S, M]: each node's coordinate p(x | xi_i), 0 off the box
+        for f, w in zip(flat, weight):
+            pc = torch.where(f.unsqueeze(-1) == self._node_index, w.unsqueeze(-1), 0.0)
+            p = pc if p is None else p + pc
+        grads = p.to(delta.dtype).unsqueeze(-1) * delta.unsqueeze(-2)
         return {"values": grads.reshape(*S, *self.grid_shape, self.out_features)}
+
+
+def _cell(g: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """The cell of each ``x`` (within [g_0, g_last]) on the axis ``g``: how many inner nodes lie at or below it, which
+    is ``searchsorted(g, x, right=True) - 1`` clamped to the last cell. A short axis (the thesis's meshes) counts
+    node by node, elementwise, so a compiled step fuses it; a long one in one comparison against all nodes."""
+    if g.numel() <= 17:
+        i = torch.zeros(x.shape, dtype=torch.long, device=x.device)
+        for j in range(1, g.numel() - 1):
+            i = i + (g[j] <= x).long()
+        return i
+    return (g[1:-1] <= x.unsqueeze(-1)).sum(-1)

@@ -344,11 +344,10 @@ class BatchedRunner:
         would recompile it). With ``loop`` the graph writes the runner's own tensors in place, so a tensor set from
         outside (a checkpoint, ``runner.state = ...``, a callback's turn) is copied once; without, the graph returns
         new tensors, kept as they are when their strides are the first state's, copied into them otherwise."""
-        in_place = self.loop
         for key, v in self.state.items():
             if v is self._owned.get(key):
                 continue
-            if in_place or key not in self._owned or v.stride() != self._owned[key].stride():
+            if self.loop or key not in self._owned or v.stride() != self._owned[key].stride():
                 v = self._owned_copy(v)
             self.state[key] = self._owned[key] = v
 

@@ -74,6 +74,26 @@ def test_barycentric_gradient_is_the_barycentric_coordinates():
     torch.testing.assert_close(p.reshape(-1)[flat], weight)
 
 
+@pytest.mark.parametrize("long_axis", [False, True])
+def test_barycentric_cell_is_numpys_searchsorted_on_and_between_nodes(long_axis):
+    """The enclosing box (its lowest corner's node) of points exactly on nodes, between them and outside the
+    mesh is the cell numpy's searchsorted (side="right") finds, clamped to the last cell, on a non-uniform mesh
+    (short axes count node by node, a long one in one comparison)."""
+    rng = np.random.default_rng(3)
+    first = np.sort(rng.uniform(-1, 2, 30)) if long_axis else np.array([-1.0, -0.3, 0.2, 0.9, 2.0])
+    grid = [first, np.array([0.0, 0.5, 3.0])]
+    interp = BarycentricInterpolator([torch.tensor(g) for g in grid], dtype=torch.float64)
+    axes = [np.concatenate([g, rng.uniform(g[0] - 1, g[-1] + 1, 40)]) for g in grid]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
+    cells = [
+        np.clip(np.searchsorted(g, np.clip(pts[:, d], g[0], g[-1]), side="right") - 1, 0, len(g) - 2)
+        for d, g in enumerate(grid)
+    ]
+    flat, weight = interp.coordinates(torch.tensor(pts))
+    np.testing.assert_array_equal(flat[:, 0].numpy(), cells[0] * len(grid[1]) + cells[1])
+    assert (weight >= 0).all() and torch.allclose(weight.sum(-1), torch.ones(len(pts), dtype=torch.float64))
+
+
 def test_quadratic_features_follow_the_thesis_order():
     x = torch.tensor([2.0, 3.0, 5.0, 7.0])
     x1, x2, x3, x4 = x
