@@ -66,7 +66,6 @@ class BarycentricInterpolator(nn.Module):
         corners = torch.cartesian_prod(*[torch.tensor([0, 1])] * self.in_features).reshape(-1, self.in_features)
         self.register_buffer("_corners", corners, persistent=False)
         self._corner_list = corners.tolist()
-        self.register_buffer("_node_index", torch.arange(math.prod(self.grid_shape)), persistent=False)
 
     def nodes(self) -> list[torch.Tensor]:
         return [getattr(self, f"nodes_{d}") for d in range(self.in_features)]
@@ -114,15 +113,12 @@ class BarycentricInterpolator(nn.Module):
     @torch.no_grad()
     def per_sample_grads(self, x: torch.Tensor, delta: torch.Tensor) -> dict[str, torch.Tensor]:
         """d(delta . V(x))/d values per sample: the barycentric coordinates times ``delta`` (eqs. 3.8, 3.10),
-        dense ``[*S, n_1, ..., n_N, out]``. Built node by node from the box's 2^N (distinct) corners, one
-        comparison per corner rather than a scatter: a compiled step fuses it with the trace update."""
-        flat, weight = self._corners_of(x)
-        S = flat[0].shape
-        p = None  # [*S, M]: each node's coordinate p(x | xi_i), 0 off the box
-        for f, w in zip(flat, weight):
-            pc = torch.where(f.unsqueeze(-1) == self._node_index, w.unsqueeze(-1), 0.0)
-            p = pc if p is None else p + pc
-        grads = p.to(delta.dtype).unsqueeze(-1) * delta.unsqueeze(-2)
+        dense ``[*S, n_1, ..., n_N, out]``."""
+        flat, weight = self.coordinates(x)
+        S = flat.shape[:-1]
+        grads = torch.zeros(*S, math.prod(self.grid_shape), self.out_features, dtype=delta.dtype, device=delta.device)
+        index = flat.unsqueeze(-1).expand(*S, flat.shape[-1], self.out_features)
+        grads.scatter_add_(-2, index, weight.unsqueeze(-1) * delta.unsqueeze(-2))
         return {"values": grads.reshape(*S, *self.grid_shape, self.out_features)}
 
 
