@@ -77,8 +77,8 @@ class BarycentricInterpolator(nn.Module):
 
     def _corners_of(self, x: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """``coordinates`` as one ``[*x.shape[:-1]]`` tensor per corner of the box (in ``_corners`` order), built
-        elementwise (no reduction over the corners or axes), so that a compiled step fuses the lookup, the
-        interpolation and the score into its kernels instead of materialising each intermediate."""
+        elementwise (no reduction over the corners or axes, no searchsorted), so that a compiled step fuses the
+        lookup and the interpolation into its kernels."""
         check_input(x, self.in_features, self.batch_shape)
         idx, frac = [], []
         for d, g in enumerate(self.nodes()):
