@@ -545,7 +545,9 @@ class CableTrackingEnv(EnvBase):
         pose = self._pose_seeing(point, heading, delta, x0, h)
         # curved layouts may hide the cable from such a pose: centre and align those
         hidden = self._measure(pose.to(self.dtype))[..., 2:] == 0
-        centred = self._pose_seeing(point, heading, torch.zeros_like(delta), torch.zeros_like(x0), h)
+        # (_pose_seeing with delta = x0 = 0: the cable point straight below, on the cable's heading)
+        zeros = torch.zeros_like(heading)
+        centred = torch.stack([point[..., 0], point[..., 1], SEABED_DEPTH_M - h + zeros, zeros, zeros, heading], -1)
         pose = torch.where(hidden, centred, pose).to(self.dtype)
         at_rest = {k: (pose if k == "pose" else torch.zeros_like(pose)) for k in VEHICLE_KEYS}
         start = self.state_at(TensorDict(at_rest, batch_size=lead), direction.to(self.dtype))
@@ -657,7 +659,12 @@ class CableTrackingEnv(EnvBase):
         r_sway, r_yaw = -weight * c_sway, -weight * c_yaw
         # the same costs on the noise-free camera model (the state reached, its rates over this step): one metric
         # for any cable sensor, the geometric one with injected noise or the vision system (true_reward_*)
-        truth = self.observe(self._measure(vehicle.get("pose"))[..., :2], self._measure(td.get("pose"))[..., :2])
+        if gap is None and self._vision is None:
+            # the report is the camera model's: this step's frame and the last (``reported``, the frame of the pose
+            # the step started from, by ``transition`` or ``state_at``), so the truth is the report itself
+            truth = report
+        else:
+            truth = self.observe(self._measure(vehicle.get("pose"))[..., :2], self._measure(td.get("pose"))[..., :2])
         t_sway, t_yaw = self.continuous_costs(truth, a)
         reward = discrete if self.reward_mode == "discrete" else r_sway + r_yaw
         return TensorDict(

@@ -13,7 +13,7 @@ from torchrl.envs.utils import check_env_specs
 
 from auv_torchrl.envs.cable_tracking import LAYOUTS, CableTrackingEnv, RealityGap, make_layout
 from auv_torchrl.envs.cable_tracking.camera import PinholeCamera
-from auv_torchrl.envs.cable_tracking.env import SEABED_DEPTH_M, ZONE_THETA, ZONE_X_G
+from auv_torchrl.envs.cable_tracking.env import SEABED_DEPTH_M, ZONE_THETA, ZONE_X_G, observe
 
 W = PinholeCamera().half_width
 NO_GAP = dict(
@@ -161,6 +161,34 @@ def test_true_rewards_are_the_costs_of_the_state_reached_on_the_noise_free_camer
         reported, truth = reported + td["reward_yaw"], truth + td["true_reward_yaw"]
     # the noise in Theta and its finite-difference rate (~2.5 rad/s std, clipped at 1) costs ~0.2 a step
     assert float((truth - reported).mean()) > 0.3 and float((reported < truth).double().mean()) > 0.8
+
+
+def test_true_rewards_without_gap_are_the_camera_on_the_poses_before_and_after_each_step():
+    # independent truth: the camera's view of the pose a step starts from and of the pose it reaches (the true
+    # rates are their finite differences), across restarts from start_states as the batched runner does them
+    env = CableTrackingEnv(batch_size=(32,), seed=4, reward="continuous", layout="chicane_left", max_steps=15)
+    g = torch.Generator().manual_seed(5)
+    td = env.start_states(torch.rand(32, 3, generator=g)).select(*env.state_keys)
+    restarted = 0
+    for _ in range(60):
+        a = torch.rand(32, 2, generator=g) * 2 - 1
+        nxt = env.transition(td.clone().set("action", a))
+        seen = [
+            env.camera.view(env.layout.segments_m, p[:, :2], p[:, 5], SEABED_DEPTH_M - p[:, 2], env.layout.thickness_m)
+            for p in (td["pose"], nxt["pose"])
+        ]
+        before, after = [torch.stack([v.theta, v.x_g], -1) for v in seen]
+        sway, yaw = env.continuous_costs(observe(after, before, env.dt_s), a)
+        kept = seen[1].visible  # a lost cable's cost is weighted (test_cable_lost_where_geometry_says_and_priced)
+        torch.testing.assert_close(nxt["true_reward_sway"][kept, 0], -sway[kept], rtol=1e-5, atol=1e-7)
+        torch.testing.assert_close(nxt["true_reward_yaw"][kept, 0], -yaw[kept], rtol=1e-5, atol=1e-7)
+        done = nxt["done"]
+        start = env.start_states(torch.rand(32, 3, generator=g))
+        td = td.empty()
+        for key in env.state_keys:
+            td.set(key, torch.where(done.reshape(32, *[1] * (nxt[key].dim() - 1)), start[key], nxt[key]))
+        restarted += int(done.sum())
+    assert restarted > 0
 
 
 def test_cable_lost_where_geometry_says_and_priced():

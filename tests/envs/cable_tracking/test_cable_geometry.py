@@ -200,3 +200,20 @@ def test_layout_rejects_bad_input():
         CableLayout("x", torch.zeros(1, 2))
     with pytest.raises(ValueError, match="pieces"):
         from_pieces([(0.0, 1.0)])
+
+
+@pytest.mark.parametrize("pieces", [[(9.0, 0.0)], [(2.0, 0.0), (1.0, 0.5), (2.0, 0.0)], [(3.0, 0.0), (9.0, -0.25)]])
+def test_locate_matches_numpy_segment_search(pieces):
+    # independent truth: numpy's searchsorted for the segment (polylines of <= 64 vertices count vertices instead:
+    # the first two), the
+    # heading of that segment (it tells which segment was taken at a vertex, where both give the same point)
+    lay = from_pieces(pieces, ds_m=0.1)
+    cum, v = lay.cumulative_m.numpy(), lay.vertices_m.numpy()
+    s = np.concatenate([[-1.0, 0.0, lay.length_m, lay.length_m + 1.0], cum, np.linspace(0.0, lay.length_m, 53)])
+    pts, psi = lay.locate(torch.tensor(s))
+    sc = np.clip(s, 0.0, lay.length_m)
+    i = np.clip(np.searchsorted(cum, sc, side="right") - 1, 0, len(cum) - 2)
+    d = v[i + 1] - v[i]
+    expect = v[i] + ((sc - cum[i]) / (cum[i + 1] - cum[i]))[:, None] * d
+    np.testing.assert_allclose(pts.numpy(), expect, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(psi.numpy(), np.arctan2(d[:, 1], d[:, 0]), rtol=0, atol=1e-12)
