@@ -1,4 +1,4 @@
-"""Shared pieces of the ensemble convention (DESIGN.md): batched linear maps, input checks, init."""
+"""Shared pieces of the ensemble convention (DESIGN.md): batched linear maps, input checks, init, interval lookup."""
 
 from __future__ import annotations
 
@@ -66,3 +66,29 @@ def check_streams(streams: BatchedStreams, shape: torch.Size) -> None:
         raise ValueError(
             f"streams: batch shape {tuple(streams.batch_shape)} differs from the observations' batch {tuple(shape)}"
         )
+
+
+_COUNT_NODE_BY_NODE = 17
+_COUNT_ONE_REDUCTION = 64
+"""``intervals_passed``' forms by the number of nodes: node by node up to 17 (the thesis's meshes), one
+comparison against all inner nodes up to 64, ``searchsorted`` beyond."""
+
+
+def intervals_passed(nodes: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """The interval of the increasing ``nodes`` ``[P]`` (``P >= 2``) holding each ``x``, as the count of the inner
+    nodes ``nodes[1:-1]`` at or below it (int64, ``x.shape``): ``searchsorted(nodes, x, right=True) - 1`` clamped
+    to ``[0, P - 2]`` (a point on a node is in the interval that node starts; ``nodes[-1]`` and beyond in the last,
+    below ``nodes[0]`` the first). The barycentric mesh's cells (3.4.2) and a cable polyline's segments use it.
+
+    Short node lists count node by node, elementwise, and a middle-sized one in one comparison against all inner
+    nodes, so that a compiled step keeps the lookup in its fused kernel (``searchsorted`` is an external call);
+    long ones use ``searchsorted``. All forms give the same integers."""
+    p = nodes.numel()
+    if p <= _COUNT_NODE_BY_NODE:
+        i = torch.zeros(x.shape, dtype=torch.long, device=x.device)
+        for j in range(1, p - 1):
+            i = i + (nodes[j] <= x).long()
+        return i
+    if p <= _COUNT_ONE_REDUCTION:
+        return (nodes[1:-1] <= x.unsqueeze(-1)).sum(-1)
+    return (torch.searchsorted(nodes, x.reshape(-1), right=True) - 1).clamp(0, p - 2).reshape(x.shape)

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from auv_torchrl.modules._batched import check_input, init_uniform_
+from auv_torchrl.modules._batched import check_input, init_uniform_, intervals_passed
 from auv_torchrl.random import BatchedStreams
 
 
@@ -83,7 +83,7 @@ class BarycentricInterpolator(nn.Module):
         idx, frac = [], []
         for d, g in enumerate(self.nodes()):
             xd = x[..., d].to(g.dtype).clamp(g[0], g[-1])
-            i = _cell(g, xd)
+            i = intervals_passed(g, xd)  # the cell: searchsorted(right) - 1, clamped
             frac.append((xd - g[i]) / (g[i + 1] - g[i]))
             idx.append(i)
         strides = [math.prod(self.grid_shape[d + 1 :]) for d in range(self.in_features)]
@@ -121,14 +121,3 @@ class BarycentricInterpolator(nn.Module):
         grads.scatter_add_(-2, index, weight.unsqueeze(-1) * delta.unsqueeze(-2))
         return {"values": grads.reshape(*S, *self.grid_shape, self.out_features)}
 
-
-def _cell(g: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """The cell of each ``x`` (within [g_0, g_last]) on the axis ``g``: how many inner nodes lie at or below it, which
-    is ``searchsorted(g, x, right=True) - 1`` clamped to the last cell. A short axis (the thesis's meshes) counts
-    node by node, elementwise, so a compiled step fuses it; a long one in one comparison against all nodes."""
-    if g.numel() <= 17:
-        i = torch.zeros(x.shape, dtype=torch.long, device=x.device)
-        for j in range(1, g.numel() - 1):
-            i = i + (g[j] <= x).long()
-        return i
-    return (g[1:-1] <= x.unsqueeze(-1)).sum(-1)

@@ -25,9 +25,8 @@ from dataclasses import dataclass
 
 import torch
 
-_COUNT_MAX_VERTICES = 64
-"""Polylines of at most this many vertices find a point's segment by a comparison count, longer ones by
-``searchsorted`` (the same index)."""
+from auv_torchrl.modules._batched import intervals_passed
+
 LAYOUTS = ("straight", "chicane_left", "chicane_right", "wide_right", "wide_left")
 
 
@@ -79,12 +78,7 @@ class CableLayout:
         """Point ``[..., 2]`` and heading ``[...]`` (rad) of the cable at arc length ``s_m`` (clamped to the cable)."""
         s = torch.as_tensor(s_m, dtype=torch.float64).clamp(0.0, self.length_m)
         cum = self.cumulative_m
-        if cum.numel() <= _COUNT_MAX_VERTICES:
-            # the segment index as a count of the inner vertices passed (= searchsorted(right) - 1, clamped): a
-            # compiled step keeps it in its fused kernel, where searchsorted is an external call
-            i = (s.unsqueeze(-1) >= cum[1:-1]).sum(-1)
-        else:
-            i = (torch.searchsorted(cum, s.reshape(-1), right=True) - 1).clamp(0, cum.numel() - 2).reshape(s.shape)
+        i = intervals_passed(cum, s)  # the segment: the inner vertices passed
         a, b = self.vertices_m[i], self.vertices_m[i + 1]
         frac = ((s - cum[i]) / (cum[i + 1] - cum[i])).unsqueeze(-1)
         d = b - a

@@ -20,6 +20,7 @@ from auv_torchrl.modules import (
     SoftmaxHead,
     uniform_mesh,
 )
+from auv_torchrl.modules._batched import intervals_passed
 from auv_torchrl.random import BatchedStreams
 
 
@@ -92,6 +93,25 @@ def test_barycentric_cell_is_numpys_searchsorted_on_and_between_nodes(long_axis)
     flat, weight = interp.coordinates(torch.tensor(pts))
     np.testing.assert_array_equal(flat[:, 0].numpy(), cells[0] * len(grid[1]) + cells[1])
     assert (weight >= 0).all() and torch.allclose(weight.sum(-1), torch.ones(len(pts), dtype=torch.float64))
+
+
+@pytest.mark.parametrize("p", [2, 3, 11, 17, 18, 64, 65, 200])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_intervals_passed_is_numpys_searchsorted_on_between_and_outside_nodes(p, dtype):
+    """Every form (node by node up to 17 nodes, one reduction up to 64, searchsorted beyond) gives numpy's
+    searchsorted(side="right") - 1, clamped to [0, P - 2], on every node, between nodes and outside the range."""
+    rng = np.random.default_rng(p)
+    nodes = np.sort(rng.choice(np.arange(-500, 500), p, replace=False)).astype(np.float64) / 100
+    between = rng.uniform(nodes[0], nodes[-1], 3 * p)
+    outside = np.array([nodes[0] - 1.0, nodes[0] - 1e-3, nodes[-1] + 1e-3, nodes[-1] + 7.0])
+    x = np.concatenate([nodes, between, outside]).astype(torch.empty(0, dtype=dtype).numpy().dtype)
+    g = nodes.astype(x.dtype)
+    expect = np.clip(np.searchsorted(g, x, side="right") - 1, 0, p - 2)
+    got = intervals_passed(torch.tensor(g), torch.tensor(x).reshape(-1, 1, 1)).reshape(-1)
+    assert got.dtype == torch.long and got.shape == (x.size,)
+    np.testing.assert_array_equal(got.numpy(), expect)
+    # a batch of any shape keeps its shape
+    assert intervals_passed(torch.tensor(g), torch.tensor(x[:6]).reshape(2, 3)).shape == (2, 3)
 
 
 def test_quadratic_features_follow_the_thesis_order():
