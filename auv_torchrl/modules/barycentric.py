@@ -120,4 +120,3 @@ class BarycentricInterpolator(nn.Module):
         index = flat.unsqueeze(-1).expand(*S, flat.shape[-1], self.out_features)
         grads.scatter_add_(-2, index, weight.unsqueeze(-1) * delta.unsqueeze(-2))
         return {"values": grads.reshape(*S, *self.grid_shape, self.out_features)}
-

@@ -204,8 +204,9 @@ def test_layout_rejects_bad_input():
 
 @pytest.mark.parametrize("pieces", [[(9.0, 0.0)], [(2.0, 0.0), (1.0, 0.5), (2.0, 0.0)], [(3.0, 0.0), (9.0, -0.25)]])
 def test_locate_matches_numpy_segment_search(pieces):
-    # independent truth: numpy's searchsorted for the segment (``intervals_passed``' three forms: 2 vertices, 13
-    # node by node, 92 by searchsorted), the heading of that segment (it tells which segment was taken at a vertex, where both give the same point)
+    # independent truth: numpy's searchsorted for the segment (``intervals_passed``' forms: 2 and 13 vertices node
+    # by node, 92 by searchsorted), the heading of that segment (it tells which segment was taken at a vertex, where
+    # both give the same point)
     lay = from_pieces(pieces, ds_m=0.1)
     cum, v = lay.cumulative_m.numpy(), lay.vertices_m.numpy()
     s = np.concatenate([[-1.0, 0.0, lay.length_m, lay.length_m + 1.0], cum, np.linspace(0.0, lay.length_m, 53)])
