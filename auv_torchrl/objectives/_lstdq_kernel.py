@@ -10,10 +10,12 @@ output is allocated and copied per step. The op is functional (torch 2.13 cannot
 op inside a ``while_loop`` body). The trace and b, the refactorisation branch and the angle gate stay in torch.
 
 The op is C++ (float64, CPU), built on first use by ``torch.utils.cpp_extension.load`` into the torch extensions
-directory (cached there; rebuilt only when the source changes) and registered with ``torch.library`` (schema and CPU
-kernel in C++, the fake impl here), so a compiled graph (a ``while_loop`` body, inductor's C++ wrapper) calls it
-without a graph break. Without a working C++ compiler ``available()`` is False after one warning, and ``LSTDQ`` uses
-its torch path.
+directory (cached there; rebuilt only when the source changes) and registered through torch's stable C++ API
+(``torch/csrc/stable``: schema and CPU kernel in C++, the fake impl here), so a compiled graph (a ``while_loop`` body,
+inductor's C++ wrapper) calls it without a graph break. The stable headers, not ATen's and ``torch/library.h``'s,
+keep the build short on a fresh machine (a fraction of the full headers' compile time); its argument checks raise
+c10's TypeError / ValueError (``c10/util/Exception.h``, light), as the Python entry's. Without a working C++
+compiler ``available()`` is False after one warning, and ``LSTDQ`` uses its torch path.
 """
 
 from __future__ import annotations
@@ -31,8 +33,10 @@ CFLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-ffp-contract=off")
 """No fused multiply-adds: z, A, b come out bit for bit as the torch path's; the loops vectorise (omp simd)."""
 
 SOURCE = r"""
-#include <ATen/ATen.h>
-#include <torch/library.h>
+#include <torch/csrc/stable/library.h>
+#include <torch/csrc/stable/ops.h>
+#include <torch/csrc/stable/tensor.h>
+#include <c10/util/Exception.h>
 #include <cmath>
 #include <vector>
 
@@ -205,35 +209,44 @@ void runs_lockstep(int64_t N, const double* pA, const double* pAi, const bool* p
   for (; n < N; ++n) lockstep<D, 1>(n, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift);
 }
 
-void check(const at::Tensor& t, const char* name, at::ScalarType dtype, int64_t numel) {
-  TORCH_CHECK_TYPE(t.scalar_type() == dtype, name, ": expected ", dtype, ", got ", t.scalar_type());
-  TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": expected a CPU tensor, got ", t.device());
-  TORCH_CHECK_VALUE(t.numel() == numel, name, ": expected ", numel, " elements, got shape ", t.sizes());
+using torch::stable::Tensor;
+using torch::headeronly::ScalarType;
+
+const char* dtype_name(ScalarType t) {
+  return t == ScalarType::Double ? "torch.float64" : t == ScalarType::Bool ? "torch.bool" : "another dtype";
 }
 
-std::tuple<at::Tensor, at::Tensor> lstdq_sm_step(const at::Tensor& A, const at::Tensor& A_inv,
-                                                 const at::Tensor& inv_ok, const at::Tensor& z, const at::Tensor& d,
-                                                 const at::Tensor& b, double rtol, double drift) {
-  TORCH_CHECK_VALUE(z.dim() >= 1, "z: expected [*B, D], got shape ", z.sizes());
+// the argument named: TypeError for a dtype, ValueError for a device or a shape (as the Python entry's checks)
+void check(const Tensor& t, const char* name, ScalarType dtype, int64_t numel) {
+  TORCH_CHECK_TYPE(t.scalar_type() == dtype, name, ": expected ", dtype_name(dtype), ", got ",
+                   dtype_name(t.scalar_type()));
+  TORCH_CHECK_VALUE(t.is_cpu(), name, ": expected a CPU tensor");
+  TORCH_CHECK_VALUE(t.numel() == numel, name, ": expected ", numel, " elements, got ", t.numel());
+}
+
+Tensor dense(const Tensor& t) { return t.is_contiguous() ? t : torch::stable::contiguous(t); }
+
+std::tuple<Tensor, Tensor> lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, Tensor z, Tensor d, Tensor b,
+                                         double rtol, double drift) {
+  TORCH_CHECK_VALUE(z.dim() >= 1, "z: expected [*B, D], got a 0-d tensor");
   const int64_t D = z.size(-1), N = D ? z.numel() / D : 0;
-  check(A, "A", at::kDouble, N * D * D);
-  check(A_inv, "A_inv", at::kDouble, N * D * D);
-  check(inv_ok, "inv_ok", at::kBool, N);
-  check(z, "z", at::kDouble, N * D);
-  check(d, "d", at::kDouble, N * D);
-  check(b, "b", at::kDouble, N * D);
-  const at::Tensor Ac = A.contiguous(), Aic = A_inv.contiguous(), okc = inv_ok.contiguous();
-  const at::Tensor zc = z.contiguous(), dc = d.contiguous(), bc = b.contiguous();
+  check(A, "A", ScalarType::Double, N * D * D);
+  check(A_inv, "A_inv", ScalarType::Double, N * D * D);
+  check(inv_ok, "inv_ok", ScalarType::Bool, N);
+  check(z, "z", ScalarType::Double, N * D);
+  check(d, "d", ScalarType::Double, N * D);
+  check(b, "b", ScalarType::Double, N * D);
+  const Tensor Ac = dense(A), Aic = dense(A_inv), okc = dense(inv_ok), zc = dense(z), dc = dense(d), bc = dense(b);
   std::vector<int64_t> shape(z.sizes().begin(), z.sizes().end() - 1);
   const std::vector<int64_t> flags(shape);
   shape.push_back(3);
   shape.push_back(D);
-  at::Tensor vec = at::empty(shape, z.options()), good = at::empty(flags, inv_ok.options());
-  const double *pA = Ac.data_ptr<double>(), *pAi = Aic.data_ptr<double>(), *pz = zc.data_ptr<double>();
-  const double *pd = dc.data_ptr<double>(), *pb = bc.data_ptr<double>();
-  const bool* pok = okc.data_ptr<bool>();
-  double* pvec = vec.data_ptr<double>();
-  bool* pgood = good.data_ptr<bool>();
+  Tensor vec = torch::stable::new_empty(z, shape), good = torch::stable::new_empty(inv_ok, flags);
+  const double *pA = Ac.const_data_ptr<double>(), *pAi = Aic.const_data_ptr<double>();
+  const double *pz = zc.const_data_ptr<double>(), *pd = dc.const_data_ptr<double>(), *pb = bc.const_data_ptr<double>();
+  const bool* pok = okc.const_data_ptr<bool>();
+  double* pvec = vec.mutable_data_ptr<double>();
+  bool* pgood = good.mutable_data_ptr<bool>();
 #define RUNS(DD) runs<DD>(N, D, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift)
   switch (D) {  // the cart-pole's sizes unrolled, any other D at run time
     case 16: runs_lockstep<16>(N, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift); break;
@@ -245,19 +258,19 @@ std::tuple<at::Tensor, at::Tensor> lstdq_sm_step(const at::Tensor& A, const at::
 
 }  // namespace
 
-TORCH_LIBRARY(auv_torchrl, m) {
+STABLE_TORCH_LIBRARY(auv_torchrl, m) {
   m.def("lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, Tensor z, Tensor d, Tensor b, float rtol, "
         "float drift) -> (Tensor, Tensor)");
 }
 
-TORCH_LIBRARY_IMPL(auv_torchrl, CPU, m) { m.impl("lstdq_sm_step", &lstdq_sm_step); }
+STABLE_TORCH_LIBRARY_IMPL(auv_torchrl, CPU, m) { m.impl("lstdq_sm_step", TORCH_BOX(&lstdq_sm_step)); }
 """
 
 
 @functools.cache
 def available() -> bool:
-    """Whether the op is there: built (the first call per source version, ~30 s) and loaded once per process; False,
-    with one warning, where that fails (e.g. no C++ compiler)."""
+    """Whether the op is there: built (the first call per source version) and loaded once per process; False, with
+    one warning, where that fails (e.g. no C++ compiler)."""
     return _build()
 
 
