@@ -57,15 +57,30 @@ inline v4 ld(const double* p) {
   return v;
 }
 
+typedef long long v4i __attribute__((vector_size(32)));
+
 // y = M x for a row-major M, D a multiple of 4: four-wide partial sums per row, then their sum
+// (a0 + a1) + (a2 + a3); four rows at a time, their partial sums transposed so that the four rows' final sums are
+// the same adds done lane-wise (no horizontal reductions, the same numbers)
 template <int64_t D>
-inline void matvec_rows(double* __restrict__ y, const double* __restrict__ M, const double* __restrict__ x) {
+__attribute__((always_inline)) inline void matvec_rows(double* __restrict__ y, const double* __restrict__ M,
+                                                       const double* __restrict__ x) {
   v4 xv[D / 4];
   for (int64_t k = 0; k < D / 4; ++k) xv[k] = ld(x + 4 * k);
-  for (int64_t i = 0; i < D; ++i) {
-    v4 acc = ld(M + i * D) * xv[0];
-    for (int64_t k = 1; k < D / 4; ++k) acc += ld(M + i * D + 4 * k) * xv[k];
-    y[i] = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+  for (int64_t i = 0; i < D; i += 4) {
+    v4 acc[4];
+    for (int r = 0; r < 4; ++r) {
+      acc[r] = ld(M + (i + r) * D) * xv[0];
+      for (int64_t k = 1; k < D / 4; ++k) acc[r] += ld(M + (i + r) * D + 4 * k) * xv[k];
+    }
+    const v4 t0 = __builtin_shuffle(acc[0], acc[1], (v4i){0, 4, 2, 6});  // (P0 Q0 P2 Q2)
+    const v4 t1 = __builtin_shuffle(acc[0], acc[1], (v4i){1, 5, 3, 7});  // (P1 Q1 P3 Q3)
+    const v4 t2 = __builtin_shuffle(acc[2], acc[3], (v4i){0, 4, 2, 6});  // (R0 S0 R2 S2)
+    const v4 t3 = __builtin_shuffle(acc[2], acc[3], (v4i){1, 5, 3, 7});  // (R1 S1 R3 S3)
+    const v4 l0 = __builtin_shuffle(t0, t2, (v4i){0, 1, 4, 5}), l2 = __builtin_shuffle(t0, t2, (v4i){2, 3, 6, 7});
+    const v4 l1 = __builtin_shuffle(t1, t3, (v4i){0, 1, 4, 5}), l3 = __builtin_shuffle(t1, t3, (v4i){2, 3, 6, 7});
+    const v4 out = (l0 + l1) + (l2 + l3);
+    __builtin_memcpy(y + i, &out, sizeof out);
   }
 }
 
@@ -226,6 +241,18 @@ void check(const Tensor& t, const char* name, ScalarType dtype, int64_t numel) {
 
 Tensor dense(const Tensor& t) { return t.is_contiguous() ? t : torch::stable::contiguous(t); }
 
+// an uninitialised contiguous CPU tensor, by the C shim (what inductor's own C++ wrapper allocates with)
+Tensor empty_cpu(const std::vector<int64_t>& shape, int32_t dtype) {
+  std::vector<int64_t> strides(shape.size());
+  int64_t stride = 1;
+  for (size_t k = shape.size(); k-- > 0;) strides[k] = stride, stride *= shape[k];
+  AtenTensorHandle handle = nullptr;
+  TORCH_CHECK(aoti_torch_empty_strided(int64_t(shape.size()), shape.data(), strides.data(), dtype,
+                                       aoti_torch_device_type_cpu(), 0, &handle) == AOTI_TORCH_SUCCESS,
+              "lstdq_sm_step: could not allocate its outputs");
+  return Tensor(handle);
+}
+
 std::tuple<Tensor, Tensor> lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, Tensor z, Tensor d, Tensor b,
                                          double rtol, double drift) {
   TORCH_CHECK_VALUE(z.dim() >= 1, "z: expected [*B, D], got a 0-d tensor");
@@ -241,7 +268,7 @@ std::tuple<Tensor, Tensor> lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, 
   const std::vector<int64_t> flags(shape);
   shape.push_back(3);
   shape.push_back(D);
-  Tensor vec = torch::stable::new_empty(z, shape), good = torch::stable::new_empty(inv_ok, flags);
+  Tensor vec = empty_cpu(shape, aoti_torch_dtype_float64()), good = empty_cpu(flags, aoti_torch_dtype_bool());
   const double *pA = Ac.const_data_ptr<double>(), *pAi = Aic.const_data_ptr<double>();
   const double *pz = zc.const_data_ptr<double>(), *pd = dc.const_data_ptr<double>(), *pb = bc.const_data_ptr<double>();
   const bool* pok = okc.const_data_ptr<bool>();
