@@ -20,6 +20,8 @@ SHERMAN_MORRISON = "sherman_morrison"
 SOLVERS = ("ridge", "lu", SHERMAN_MORRISON)
 KERNELS = ("fused", "torch")
 MAINTAIN_EVERY = 1000
+FISHER_RATE_TABLE = 1 << 16
+"""``NACLoss(max_kl=)``: the running Fisher's weights are tabulated where 1 / fisher_rate is at most this many."""
 """``NACLoss``'s default ``maintain_every``: transitions between refactorisations of the Sherman-Morrison inverse."""
 
 
@@ -588,6 +590,12 @@ class NACLoss(EpisodicLoss):
         self.register_buffer("fisher", torch.zeros(*R, n, n, dtype=dt))
         self.register_buffer("fisher_count", torch.zeros(R, dtype=torch.long))
         self.register_buffer("kl_capped", torch.zeros(R, dtype=torch.long))  # steps the cap shortened, per run
+        # F's weight max(1 / count, fisher_rate) per count, tabulated (the same divisions, done once here): the step
+        # looks it up instead of dividing per element of F; count >= K = ceil(1 / fisher_rate) has fisher_rate
+        K = math.ceil(1.0 / self.fisher_rate)
+        if K <= FISHER_RATE_TABLE:
+            count = torch.arange(K + 1, dtype=dt).clamp_min(1.0)  # (row 0 is never read: the count is >= 1)
+            self.register_buffer("_fisher_weights", (1.0 / count).clamp_min(self.fisher_rate), persistent=False)
 
     def _kl_scale(self, score: torch.Tensor, w: torch.Tensor, stepped: torch.Tensor) -> torch.Tensor:
         """Updates F with this transition's score, then the factor min(1, sqrt(2 max_kl) / (alpha sqrt(w^T F w)))
@@ -596,7 +604,11 @@ class NACLoss(EpisodicLoss):
             return torch.ones_like(w[..., 0])
         s = score.to(self.fisher.dtype)
         self.fisher_count.add_(1)
-        rate = (1.0 / self.fisher_count.to(s.dtype)).clamp_min(self.fisher_rate)[..., None, None]
+        if hasattr(self, "_fisher_weights"):
+            table = self._fisher_weights
+            rate = table[self.fisher_count.clamp(max=table.shape[0] - 1)].to(s.dtype)[..., None, None]
+        else:
+            rate = (1.0 / self.fisher_count.to(s.dtype)).clamp_min(self.fisher_rate)[..., None, None]
         self.fisher.add_(rate * (s.unsqueeze(-1) * s.unsqueeze(-2) - self.fisher))
         w64 = w.to(self.fisher.dtype)
         wFw = (w64.unsqueeze(-2) @ self.fisher @ w64.unsqueeze(-1))[..., 0, 0]

@@ -184,3 +184,15 @@ def test_state_dict_carries_the_fisher_and_resumes_identically():
 def test_bad_values_raise(kw, name):
     with pytest.raises(ValueError, match=name):
         NACLoss(actor(2), QuadraticFeatures(4), **kw)
+
+
+@pytest.mark.parametrize("rate", [1e-3, 0.3, 1 / 7, 1.0])
+def test_the_tabulated_fisher_weight_is_the_division_bit_for_bit(rate):
+    """The running Fisher's weight max(1 / count, fisher_rate), looked up per count, is Python's correctly rounded
+    division for every count, past 1 / fisher_rate too."""
+    act = PolicyActor(LinearGaussian(4, 1, sigma2=0.1, batch_shape=(2,)))
+    loss = NACLoss(act, QuadraticFeatures(4), max_kl=1e-3, fisher_rate=rate, step_size=0.01)
+    table = loss._fisher_weights
+    counts = range(1, 5 * table.shape[0] + 10)
+    looked_up = table[torch.tensor(counts).clamp(max=table.shape[0] - 1)]
+    assert looked_up.tolist() == [max(1.0 / n, rate) for n in counts]
