@@ -35,7 +35,7 @@ from auv_torchrl.envs.cable_tracking.references import mean_returns, proportiona
 from auv_torchrl.modules import ANN, GaussianHead, PolicyActor
 from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.training.cable import barycentric_sub_policies
-from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, runner_options, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -139,9 +139,7 @@ def make_runner(args: Args, name: str, env: CableTrackingEnv, **options) -> Batc
     override the runner's arguments (``fuse=None``: the recipe's ``FUSE[name]``)."""
     model = learner(args, name, env)
     kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile)
-    options = {**kw, **options}
-    options["fuse"] = FUSE[name] if options.get("fuse") is None else options["fuse"]
-    return BatchedRunner(env, model, **options)
+    return BatchedRunner(env, model, **runner_options(kw, options, FUSE[name]))
 
 
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:

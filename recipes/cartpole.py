@@ -43,7 +43,7 @@ from auv_torchrl.envs import references
 from auv_torchrl.envs.cartpole import CartPoleEnv
 from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
-from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, runner_options, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -214,9 +214,7 @@ def make_runner(args: Args, name: str, env: CartPoleEnv, **options) -> BatchedRu
     """The batched runner of learner ``name`` on ``env`` as the recipe steps it (``FUSE`` steps per compiled call,
     a while_loop); ``options`` override the runner's arguments (``fuse=None``: ``FUSE``)."""
     kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics="return", compile=args.compile)
-    options = {**kw, "loop": True, **options}
-    options["fuse"] = FUSE if options.get("fuse") is None else options["fuse"]
-    return BatchedRunner(env, learner(args, name, env), **options)
+    return BatchedRunner(env, learner(args, name, env), **runner_options({**kw, "loop": True}, options, FUSE))
 
 
 def main(args: Args) -> dict:

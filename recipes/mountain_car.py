@@ -40,7 +40,7 @@ from auv_torchrl.envs import references
 from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
 from auv_torchrl.modules import ANN, PolicyActor, SoftmaxHead
 from auv_torchrl.objectives import GPOMDPLoss
-from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, runner_options, select_preset
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -192,9 +192,8 @@ def make_runner(args: Args, name: str, env: MountainCarEnv, **options) -> Batche
         kw, fuse = dict(runs=args.runs, episodes=args.episodes), GPOMDP_FUSE
     else:
         kw, fuse = dict(runs=args.ql_runs, envs=args.ql_envs, episodes=args.ql_episodes, block=128), QL_FUSE
-    options = {**kw, "seed": args.seed, "metrics": "steps", "compile": args.compile, **options}
-    options["fuse"] = fuse if options.get("fuse") is None else options["fuse"]
-    return BatchedRunner(env, model, **options)
+    kw |= dict(seed=args.seed, metrics="steps", compile=args.compile)
+    return BatchedRunner(env, model, **runner_options(kw, options, fuse))
 
 
 def main(args: Args) -> dict:

@@ -50,7 +50,7 @@ from auv_torchrl.export import export_policy
 from auv_torchrl.modules import GaussianHead, LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.cable import DOFS, sub_policy_mesh
-from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, runner_options, select_preset
 from auv_torchrl.training.long_run import long_runs, select_run
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, register_algorithms, write_results
@@ -331,9 +331,8 @@ def make_runner(args: Args, name: str, env: CableTrackingEnv, **options) -> Batc
     if name not in STEP1_LEARNERS:
         raise ValueError(f"name: must be one of {tuple(STEP1_LEARNERS)} (step 2: step2_long_runs), got {name!r}")
     kw = dict(runs=args.runs, episodes=args.episodes, seed=args.seed, metrics=DOF_METRICS, action_keys=ACTION_KEYS)
-    options = {**kw, "compile": args.compile, **options}
-    options["fuse"] = STEP1_FUSE[name] if options.get("fuse") is None else options["fuse"]
-    return BatchedRunner(env, learner(args, name, env), **options)
+    kw["compile"] = args.compile
+    return BatchedRunner(env, learner(args, name, env), **runner_options(kw, options, STEP1_FUSE[name]))
 
 
 def step1(args: Args, out: Path):

@@ -1,7 +1,8 @@
 """A recipe's arguments: a dataclass with one docstring per field (CleanRL style), parsed into an
 ``argparse`` CLI whose help texts are those docstrings (read from the source), and presets
 (``--quick``) that fill in only what the user did not set (``--quick --runs 5`` runs 5), and the flag
-every recipe shares: ``--log csv|tensorboard|none`` (``recipe_logger``)."""
+every recipe shares: ``--log csv|tensorboard|none`` (``recipe_logger``); ``runner_options``, the recipes' rule for
+their runners' arguments."""
 
 from __future__ import annotations
 
@@ -130,6 +131,16 @@ def run_learner(runner, args, name: str, label: str | None = None):
         progress=(label or name) if args.progress else False,
         logger=recipe_logger(args, name),
     )
+
+
+def runner_options(defaults: Mapping, options: Mapping, fuse) -> dict:
+    """The arguments a recipe's ``make_runner(args, name, env, **options)`` passes to its ``BatchedRunner``: the
+    recipe's ``defaults`` (from its args) with the caller's ``options`` over them, and ``fuse`` (the recipe's steps
+    per compiled call) unless the caller gives one (absent or ``None``: the recipe's)."""
+    out = {**defaults, **options}
+    if out.get("fuse") is None:
+        out["fuse"] = fuse
+    return out
 
 
 def apply_preset(args: T, preset: Mapping, flag: str = "quick") -> T:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from auv_torchrl.training.cli import apply_preset, parse_args
+from auv_torchrl.training.cli import apply_preset, parse_args, runner_options
 
 
 @dataclass
@@ -99,3 +99,11 @@ def test_every_recipe_gets_the_log_flag_and_its_logger_writes_under_out_logs(tmp
         parse_args(Rec, ["--log", "wandb"])
     with pytest.raises(ValueError, match="log"):
         make_logger("wandb", tmp_path, "x")
+
+
+def test_runner_options_the_callers_options_over_the_recipes_and_the_recipes_fuse_unless_given():
+    defaults = {"runs": 100, "compile": True}
+    assert runner_options(defaults, {}, 50) == {"runs": 100, "compile": True, "fuse": 50}
+    assert runner_options(defaults, {"fuse": None, "runs": 2}, 50) == {"runs": 2, "compile": True, "fuse": 50}
+    assert runner_options(defaults, {"fuse": 1, "compile": False}, 50) == {"runs": 100, "compile": False, "fuse": 1}
+    assert defaults == {"runs": 100, "compile": True}  # the recipe's own dict is left as it was
