@@ -41,7 +41,7 @@ class Stimuli:
     """The perception module's output for N vehicles at one control step (5.2.2, 5.4).
 
     Attributes:
-        time_s: mission time [s].
+        time_s: mission time [s] (a float; a 0-d tensor in a compiled control step).
         dt_s: control period [s].
         pose: world pose (x, y, z, roll, pitch, yaw) ``[N, 6]`` [m, rad] (the navigator's), z down.
         velocity: body velocity (u, v, w, p, q, r) ``[N, 6]`` [m/s, rad/s].
@@ -52,7 +52,7 @@ class Stimuli:
         detections_in_row: consecutive frames with a detection, up to this one ``[N]`` long.
     """
 
-    time_s: float
+    time_s: float | torch.Tensor
     dt_s: float
     pose: torch.Tensor
     velocity: torch.Tensor
@@ -69,7 +69,11 @@ class Stimuli:
 
 @dataclass
 class Response:
-    """A behaviour's response (5.2.3): ``setpoint`` and ``activation`` ``[N, 6]``, ``priority`` int or ``[N]``."""
+    """A behaviour's response (5.2.3): ``setpoint`` and ``activation`` ``[N, 6]``, ``priority`` int or ``[N]``.
+
+    Its levels are checked (finite set-points, activations in [0, 1]): eagerly with one host sync and a
+    ``ValueError``; inside ``torch.compile`` without a sync, as an assert of the graph (a ``RuntimeError`` naming both
+    when the graph runs), so that a mission's control step compiles as one graph."""
 
     setpoint: torch.Tensor
     activation: torch.Tensor
@@ -88,7 +92,11 @@ class Response:
             )
         finite = torch.isfinite(self.setpoint).all()
         in_range = ((self.activation >= 0) & (self.activation <= 1)).all()
-        if not bool(finite & in_range):  # one host sync on the control path
+        if torch.compiler.is_compiling():  # in a compiled graph: the same checks, one assert raised where it runs
+            torch._assert_async(
+                finite & in_range, "setpoint: contains NaN or inf, or activation: a level outside [0, 1]"
+            )
+        elif not bool(finite & in_range):  # one host sync on the eager control path
             raise ValueError(
                 "setpoint: contains NaN or inf" if not finite else "activation: every level must lie in [0, 1]"
             )

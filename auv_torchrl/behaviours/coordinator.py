@@ -63,18 +63,24 @@ class Coordinator:
                 raise TypeError(f"responses[{i}]: expected a Response, got {type(r).__name__}")
             if r.setpoint.shape != (n, N_DOFS):
                 raise ValueError(f"responses[{i}]: setpoint shape {list(r.setpoint.shape)}, expected [{n}, {N_DOFS}]")
+        if enabled is not None and (enabled.shape != (len(responses), n) or enabled.dtype != torch.bool):
+            raise ValueError(
+                f"enabled: expected a bool tensor of shape [{len(responses)}, {n}], got "
+                f"{enabled.dtype} {list(enabled.shape)}"
+            )
+        if all(isinstance(r.priority, int) for r in responses):
+            # one order for every vehicle: the responses sorted once, in Python (stable, highest first)
+            order = sorted(range(len(responses)), key=lambda b: -responses[b].priority)
+            responses = [responses[b] for b in order]
+            enabled = enabled[order] if enabled is not None else None
         s = torch.stack([r.setpoint for r in responses])  # [B, N, 6]
         a = torch.stack([r.activation for r in responses]).to(s.dtype)
-        prio = torch.stack([torch.as_tensor(r.priority, device=s.device).expand(n) for r in responses])  # [B, N]
         if enabled is not None:
-            if enabled.shape != (len(responses), n) or enabled.dtype != torch.bool:
-                raise ValueError(
-                    f"enabled: expected a bool tensor of shape [{len(responses)}, {n}], got "
-                    f"{enabled.dtype} {list(enabled.shape)}"
-                )
             a = a * enabled.unsqueeze(-1)
-        order = torch.sort(prio, dim=0, descending=True, stable=True).indices.unsqueeze(-1).expand_as(s)
-        s, a = s.gather(0, order), a.gather(0, order)
+        if not all(isinstance(r.priority, int) for r in responses):  # an order per vehicle
+            prio = torch.stack([torch.as_tensor(r.priority, device=s.device).expand(n) for r in responses])  # [B, N]
+            order = torch.sort(prio, dim=0, descending=True, stable=True).indices.unsqueeze(-1).expand_as(s)
+            s, a = s.gather(0, order), a.gather(0, order)
         s_d, a_d = s[0], a[0]
         for s_n, a_n in zip(s[1:], a[1:]):
             w = a_n * (1 - a_d) ** self.k

@@ -79,7 +79,7 @@ class Mission:
 
     def enabled(self, marking: torch.Tensor) -> torch.Tensor:
         """``[B, N]`` bool: behaviour b is enabled for vehicle n (in a task of a marked place)."""
-        return ((marking > 0).to(torch.float32) @ self.task_matrix.to(torch.float32)).T > 0
+        return ((marking > 0).unsqueeze(-1) & self.task_matrix.to(marking.device)).any(1).T
 
     def done(self, marking: torch.Tensor) -> torch.Tensor:
         """``[N]`` bool: the vehicle holds a token in a final place."""
@@ -101,21 +101,28 @@ class Mission:
         return marking
 
     def _reset(self, before: torch.Tensor, after: torch.Tensor, stimuli: Stimuli) -> None:
+        compiling = torch.compiler.is_compiling()  # no host sync in a compiled graph: every reset, masked
         for b, name in enumerate(self.names):
             new = after[b] & ~before[b]
-            if new.any():
+            if compiling or new.any():
                 self.behaviours[name].reset(stimuli, new)
 
     def step(self, marking: torch.Tensor, stimuli: Stimuli):
         """One step of the mission and task levels: ``(marking, setpoint [N, 6], enabled [B, N],
-        fired [N, T], activation [N, 6])``."""
+        fired [N, T], activation [N, 6])``. Inside ``torch.compile`` it has no host sync (one graph per step): every
+        behaviour is asked, the disabled ones masked out, and reset with the mask of its newly enabled vehicles, which
+        may be empty (a behaviour's reset must then change nothing it answers); the checks are asserts of the graph."""
         before = self.enabled(marking)
         events = torch.stack([torch.as_tensor(e(stimuli), dtype=torch.bool).expand(stimuli.n) for e in self.events], -1)
         marking, fired = self.net.step(marking, events)
         after = self.enabled(marking)
         self._reset(before, after, stimuli)
-        # only behaviours some vehicle has enabled are asked (a disabled one counts for nothing)
-        active = after.any(-1).nonzero().squeeze(-1).tolist()
+        # only behaviours some vehicle has enabled are asked (a disabled one counts for nothing); a compiled graph
+        # asks them all (no host sync), the disabled ones masked out by the coordinator
+        if torch.compiler.is_compiling():
+            active = list(range(len(self.names)))
+        else:
+            active = after.any(-1).nonzero().squeeze(-1).tolist()
         if active:
             responses = [self.behaviours[self.names[b]](stimuli) for b in active]
             setpoint, activation = self.coordinator.fuse(responses, after[active])

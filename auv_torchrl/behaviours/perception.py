@@ -253,7 +253,8 @@ class Navigator:
         self._last = None
 
     def __call__(self, vehicle, time_s: float) -> Stimuli:
-        """Stimuli of vehicles in state ``vehicle`` (``AUV`` state: ``"pose"``, ``"velocity"`` ``[N, 6]``)."""
+        """Stimuli of vehicles in state ``vehicle`` (``AUV`` state: ``"pose"``, ``"velocity"`` ``[N, 6]``) at
+        ``time_s`` (a number, or a 0-d tensor in a compiled control step: a Python float would recompile every step)."""
         pose, velocity = vehicle["pose"], vehicle["velocity"]
         n = pose.shape[0]
         altitude = (self.seabed_depth_m - pose[:, 2]).clamp_min(1e-3)
@@ -283,7 +284,7 @@ class Navigator:
         in_row = torch.where(detected, in_row + 1, 0)
         self._last = (meas, obs, since, in_row)
         return Stimuli(
-            time_s=float(time_s),
+            time_s=time_s if isinstance(time_s, torch.Tensor) else float(time_s),
             dt_s=self.dt_s,
             pose=pose,
             velocity=velocity,

@@ -10,6 +10,9 @@ over vehicles, each in its own place.
 Why not SNAKES (on the registry): its nets hold one Python marking each, fired one transition at a
 time, so N vehicles would be N nets stepped in a Python loop; the incidence-matrix form here is a
 few lines of tensor code, batched, and the nets of a mission are small and explicit.
+
+Inside ``torch.compile`` the net steps without host syncs: its checks become asserts of the graph and
+:meth:`PetriNet.step` fires every transition with its (possibly empty) mask, the same marking as eager.
 """
 
 from __future__ import annotations
@@ -94,13 +97,25 @@ class PetriNet:
                 f"marking: expected a tensor [N, {len(self.places)}], got "
                 f"{list(marking.shape) if isinstance(marking, torch.Tensor) else type(marking).__name__}"
             )
-        if marking.dtype.is_floating_point or (marking < 0).any():
+        if marking.dtype.is_floating_point:
+            raise ValueError("marking: expected non-negative integer token counts")
+        if torch.compiler.is_compiling():  # no host sync in a compiled graph: an assert of the graph
+            torch._assert_async((marking >= 0).all(), "marking: expected non-negative integer token counts")
+        elif (marking < 0).any():
             raise ValueError("marking: expected non-negative integer token counts")
 
     def enabled(self, marking: torch.Tensor) -> torch.Tensor:
         """``[N, T]`` bool: transition t is enabled for vehicle n."""
         self._check(marking)
+        return self._enabled(marking)
+
+    def _enabled(self, marking: torch.Tensor) -> torch.Tensor:
         return (marking.unsqueeze(1) >= self.pre.to(marking.device)).all(-1)
+
+    def _move(self, marking: torch.Tensor, t: int, mask: torch.Tensor) -> torch.Tensor:
+        """The marking after transition ``t`` fires for the vehicles in ``mask`` (where it is enabled)."""
+        delta = (self.post[t] - self.pre[t]).to(marking.device)
+        return marking + mask.unsqueeze(-1).to(marking.dtype) * delta
 
     def fire(self, marking: torch.Tensor, transition: str, mask: torch.Tensor | None = None) -> torch.Tensor:
         """The marking after ``transition`` fires for the vehicles in ``mask`` ``[N]`` (default all);
@@ -112,7 +127,9 @@ class PetriNet:
                 f"mask: expected a bool tensor of shape [{marking.shape[0]}], got {mask.dtype} {list(mask.shape)}"
             )
         bad = mask & ~self.enabled(marking)[:, t]
-        if bad.any():
+        if torch.compiler.is_compiling():  # no host sync in a compiled graph: an assert of the graph
+            torch._assert_async(~bad.any(), f"transition {transition!r}: fired where it is not enabled")
+        elif bad.any():
             need = [p for p, w in zip(self.places, self.pre[t].tolist()) if w]
             vehicles = bad.nonzero().squeeze(-1).tolist()
             marked = {v: [p for p, k in zip(self.places, marking[v].tolist()) if k] for v in vehicles[:3]}
@@ -120,8 +137,7 @@ class PetriNet:
                 f"transition {transition!r}: not enabled for vehicle(s) {vehicles} (it needs "
                 f"{need}; their marked places: {marked})"
             )
-        delta = (self.post[t] - self.pre[t]).to(marking.device)
-        return marking + mask.unsqueeze(-1).to(marking.dtype) * delta
+        return self._move(marking, t, mask)
 
     def step(self, marking: torch.Tensor, events: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Fire, in declaration order, each transition that is enabled and whose event ``events[:, t]``
@@ -134,11 +150,13 @@ class PetriNet:
                 f"got {events.dtype} {list(events.shape)}"
             )
         fired = torch.zeros_like(events)
-        if not bool((events & self.enabled(marking)).any()):
+        self._check(marking)  # once: a firing only moves tokens where it is enabled
+        compiling = torch.compiler.is_compiling()  # a compiled graph fires every transition (an empty mask: no move)
+        if not compiling and not bool((events & self._enabled(marking)).any()):
             return marking, fired  # nothing can fire, and no firing could enable another (the usual step)
-        for t, name in enumerate(self.transitions):
-            go = events[:, t] & self.enabled(marking)[:, t]
-            if go.any():
-                marking = self.fire(marking, name, go)
+        for t in range(len(self.transitions)):
+            go = events[:, t] & self._enabled(marking)[:, t]
+            if compiling or go.any():
+                marking = self._move(marking, t, go)
                 fired[:, t] = go
         return marking, fired
