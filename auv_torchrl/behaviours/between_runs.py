@@ -15,6 +15,8 @@ the step cap).
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch._dynamo.config as dynamo_config
 from tensordict import TensorDict, TensorDictBase
@@ -61,52 +63,60 @@ def no_cable(pose: torch.Tensor, altitude_m: torch.Tensor) -> CableMeasurement:
 
 class _CompiledTurn:
     """The turn phase of ``CableEndTurn`` for the env's whole batch, one compiled graph per control step (one compile
-    per env, any number of turning vehicles): ``run_mission``'s control step through the mission's own code (the
-    navigator, ``Mission.step``: the net, the turn task's behaviours and the coordinator, then ``AUV.step``, a vehicle
-    held from the step it is done), on the env's own vehicles. Rows of vehicles not turning are copies of the first
-    turning one, done from the start, and dropped."""
+    per env, any number of turning vehicles): what ``run_mission`` does with the turn task, on plain tensors.
 
-    def __init__(self, env, mission, navigator):
+    In a turn phase the net goes follow -> turn (the run's end, at the first step) -> follow (the turn's goal), and
+    the turn task's two behaviours drive disjoint DoFs (Keep-Altitude heave, ``Turn180`` surge, sway and yaw), so
+    the coordinator's fusion is their union: set-point (0, 0, heave, 0, 0, yaw rate), both laws the mission's
+    behaviours' own (``KeepAltitude.heave_rate``, ``Turn180.yaw_rate``). A vehicle is held from the step its turn
+    reaches its goal (``hold_done``). Rows of vehicles not turning are copies of the first turning one, done from the
+    start, and dropped. (The mission's own coordinator does not compile: each ``Response`` validates its levels with
+    a host sync.)"""
+
+    def __init__(self, env, mission, seabed_depth_m: float):
         auv, batch, dt_s = env.auv, env.batch_size, env.dt_s
-        self.n, self.env, self.mission, self.navigator = batch.numel(), env, mission, navigator
+        keep, turn = mission.behaviours["keep_altitude"], mission.behaviours["turn"]
+        self.n, self.dt_s, self.env, self.mission = batch.numel(), dt_s, env, mission
 
-        def step(marking, padding, time_s, *state):
-            stimuli = navigator(dict(zip(STATE_KEYS, state)), time_s)
-            marking, setpoint, _, _, _ = mission.step(marking, stimuli)
-            done = mission.done(marking) | padding
+        def step(done, target_yaw, target_altitude, *state):
+            pose = state[1]
+            # Turn180's goal and law on the remaining angle, Keep-Altitude's on the navigator's altitude
+            remaining = target_yaw - pose[:, 5]
+            done = done | (remaining.abs() <= turn.tolerance)
+            yaw_rate = turn.yaw_rate(remaining)
+            altitude = (seabed_depth_m - pose[:, 2]).clamp_min(1e-3)
+            heave = keep.heave_rate(altitude - target_altitude)
+            zero = torch.zeros_like(heave)
+            setpoint = torch.stack([zero, zero, heave, zero, zero, yaw_rate], -1).to(auv.dtype)
             vehicle = TensorDict({key: x.reshape(*batch, 6) for key, x in zip(STATE_KEYS, state)}, batch_size=batch)
-            out = auv.step(vehicle, setpoint.to(auv.dtype).reshape(*batch, 6), dt_s)
+            out = auv.step(vehicle, setpoint.reshape(*batch, 6), dt_s)
             held = done.unsqueeze(-1)
-            return marking, done, *(torch.where(held, x, out[k].reshape(-1, 6)) for k, x in zip(STATE_KEYS, state))
+            return (done, *(torch.where(held, x, out[key].reshape(-1, 6)) for key, x in zip(STATE_KEYS, state)))
 
         self._step = torch.compile(step, fullgraph=True, dynamic=False)
 
     def __call__(
-        self, vehicle: TensorDict, index: torch.Tensor, marking: torch.Tensor, altitude: torch.Tensor, max_steps: int
+        self, vehicle: TensorDict, index: torch.Tensor, direction: torch.Tensor, altitude: torch.Tensor, max_steps: int
     ) -> tuple[TensorDict, torch.Tensor]:
-        """The vehicles ``index`` ``[k]`` in AUV state ``vehicle`` ``[k]``, net ``marking`` ``[k, P]``, turned: their
-        end states and steps."""
-        mission, navigator, k = self.mission, self.navigator, index.numel()
+        """The vehicles ``index`` ``[k]`` in AUV state ``vehicle`` ``[k]`` turned: their end states and steps."""
+        env, turn, k = self.env, self.mission.behaviours["turn"], index.numel()
         rows = torch.zeros(self.n, dtype=torch.long).index_copy_(0, index, torch.arange(k))
         state = [vehicle.get(key)[rows] for key in STATE_KEYS]
-        marking = marking[rows]
+        pose = state[1]
+        # the first step: the run's end fires far_end / home_end (direction -1: the run out ended), the turn starts
+        ended = env.at_run_end(pose, -direction[rows])
         padding = torch.ones(self.n, dtype=torch.bool).index_fill_(0, index, False)
-        mission.behaviours["keep_altitude"].set_altitude(altitude[rows].detach().double())
-        # no turn under way, as tensors of the batch from the start (one graph: no None to guard on)
-        turn = mission.behaviours["turn"]
-        turn.started, turn.target_yaw = torch.zeros(self.n, dtype=torch.bool), state[1].new_zeros(self.n)
-        navigator.reset()
-        marking = mission.start(navigator(dict(zip(STATE_KEYS, state)), 0.0), marking)
-        navigator.reset()  # the compiled step reads the vehicles again at time 0
-        times = torch.arange(max_steps, dtype=torch.float64) * self.env.dt_s
-        first = torch.full((self.n,), -1)
+        done = ~ended | padding
+        target_yaw = pose[:, 5] + turn.direction * math.pi
+        target_altitude = altitude[rows].to(pose.dtype)
+        first = torch.where(done, 0, -1)
         # every env's turn is a compile of the same code object: past dynamo's recompile limit (8 envs, e.g. a
         # sweep over altitudes) it would silently run eager
         with dynamo_config.patch(
             recompile_limit=1 << 20, accumulated_recompile_limit=1 << 20, fail_on_recompile_limit_hit=True
         ):
             for step in range(max_steps):
-                marking, done, *state = self._step(marking, padding, times[step], *state)
+                done, *state = self._step(done, target_yaw, target_altitude, *state)
                 first = torch.where(done & (first < 0), step, first)  # (run_mission's count: -1 if never done)
                 if bool(done.all()):
                     break
@@ -122,8 +132,8 @@ class CableEndTurn:
         turn: the turn behaviour (default ``Turn180()``: 0.3 rad/s, within 5 deg).
         max_steps: a turn not finished after this many control steps is left as it is (its next run starts
             there; ``steps`` in the log says so).
-        compile: run the turn phase as one compiled graph per control step (``_CompiledTurn``: the mission's own
-            step, one compile per env): the eager mission's turn within rounding, and no log (``None``).
+        compile: run the turn phase as one compiled graph per control step (``_CompiledTurn``: the turn task on
+            plain tensors, one compile per env): the mission's turn within rounding, and no log (``None``).
 
     ``__call__(state, index)`` takes the env states ``[k]`` of the vehicles ``index`` (flat indices into the
     env's batch) at the end of a completed run, as ``start_states`` continues them (``"direction"`` already
@@ -135,13 +145,15 @@ class CableEndTurn:
     def __init__(self, env, turn: Turn180 | None = None, max_steps: int = 600, compile: bool = False):
         if int(max_steps) != max_steps or max_steps < 1:
             raise ValueError(f"max_steps: expected a positive integer, got {max_steps}")
+        if compile and turn is not None and type(turn) is not Turn180:
+            raise TypeError(f"turn: compile=True steps Turn180's law, got a {type(turn).__name__}")
         self.env, self.max_steps, self.compile = env, int(max_steps), bool(compile)
         self.mission = long_run_mission(
             lambda s: env.at_run_end(s.pose, 1.0), lambda s: env.at_run_end(s.pose, -1.0), turn=turn
         )
         # the turn task's events and behaviours read the pose and the altitude only, never the cable
         self.navigator = Navigator(no_cable, env.dt_s)
-        self._compiled = _CompiledTurn(env, self.mission, self.navigator) if self.compile else None
+        self._compiled = _CompiledTurn(env, self.mission, self.navigator.seabed_depth_m) if self.compile else None
 
     def __call__(
         self, state: TensorDictBase, index: torch.Tensor
@@ -158,13 +170,13 @@ class CableEndTurn:
         # the run that ended went against the next run's direction: out (+1) ends at the far end
         place = torch.where(direction < 0, net.place_index("follow_out"), net.place_index("follow_back"))
         marking = torch.nn.functional.one_hot(place, len(net.places)).to(torch.long)
-        vehicle = TensorDict({key: state.get(key) for key in STATE_KEYS}, batch_size=[k])
-        if self._compiled is not None:
-            vehicle, steps = self._compiled(vehicle, index, marking, altitude, self.max_steps)
-            return env.state_at(vehicle, direction, altitude), steps, None
         self.mission.behaviours["keep_altitude"].set_altitude(altitude.detach().double())
         # a new phase: no turn under way (a finished one's goal would fire this step's turned_* at once)
         self.mission.behaviours["turn"].started = None
+        vehicle = TensorDict({key: state.get(key) for key in STATE_KEYS}, batch_size=[k])
+        if self._compiled is not None:
+            vehicle, steps = self._compiled(vehicle, index, direction, altitude, self.max_steps)
+            return env.state_at(vehicle, direction, altitude), steps, None
         auv = select_vehicles(env.auv, index, env.batch_size)
         log, vehicle = run_mission(
             auv, vehicle, self.mission, self.navigator, self.max_steps, marking=marking, hold_done=True

@@ -1,6 +1,6 @@
 """The turn between two long runs (6.4.5, ``CableEndTurn``): the compiled turn phase gives the mission's turn (the
-same steps, the same end states within rounding) for any set of turning vehicles with one graph, with the mission's own
-turn behaviour, and the turn reads no cable (a blind navigator changes nothing)."""
+same steps, the same end states within rounding) for any set of turning vehicles with one graph, and the turn reads
+no cable (a blind navigator changes nothing)."""
 
 import math
 
@@ -86,18 +86,13 @@ def test_the_turn_reads_no_cable_a_camera_navigator_gives_the_same_turn():
         assert torch.equal(a[key], b[key]), key
 
 
-def test_the_compiled_turn_steps_the_missions_own_turn_behaviour_another_law_included():
+def test_the_compiled_turn_refuses_a_turn_behaviour_whose_law_it_does_not_step():
     from auv_torchrl.behaviours import Turn180
 
-    class Slow(Turn180):  # another law than Turn180's: half its yaw rate
-        def yaw_rate(self, remaining):
-            return 0.5 * super().yaw_rate(remaining)
+    class Slow(Turn180):
+        def response(self, stimuli):
+            return super().response(stimuli)
 
-    env = make_env()
-    state, index = run_ends(env), torch.arange(TESTS)
-    slow = CableEndTurn(env, turn=Slow(), max_steps=150, compile=True)
-    got, got_steps, _ = slow(state, index)
-    want, want_steps, _ = CableEndTurn(env, turn=Slow(), max_steps=150)(state, index)
-    assert torch.equal(got_steps, want_steps) and got_steps.tolist() == [-1, -1, -1, 0]  # too slow for 150 steps
-    for key in env.state_keys:
-        torch.testing.assert_close(got[key], want[key], rtol=1e-5, atol=1e-6, msg=key)
+    with pytest.raises(TypeError, match="turn"):
+        CableEndTurn(make_env(), turn=Slow(), compile=True)
+    CableEndTurn(make_env(), turn=Turn180(tolerance_deg=3.0), compile=True)  # Turn180's own parameters are stepped
