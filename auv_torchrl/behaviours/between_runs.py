@@ -70,8 +70,13 @@ class _CompiledTurn:
     the coordinator's fusion is their union: set-point (0, 0, heave, 0, 0, yaw rate), both laws the mission's
     behaviours' own (``KeepAltitude.heave_rate``, ``Turn180.yaw_rate``). A vehicle is held from the step its turn
     reaches its goal (``hold_done``). Rows of vehicles not turning are copies of the first turning one, done from the
-    start, and dropped. (The mission's own coordinator does not compile: each ``Response`` validates its levels with
-    a host sync.)"""
+    start, and dropped.
+
+    Why not the mission's own step: ``Mission.step`` compiles as one graph (tests/behaviours/test_compiled_mission.py)
+    and through it the turn gives these end states bit for bit, but each compiled call then guards and writes back
+    the Python state of the mission's objects (the navigator's last measurement, the turn's target heading, the
+    behaviours and the net): a control step costs more than this plain-tensor step. Both step the behaviours' own
+    laws; the fusion written here is the coordinator's on these two disjoint sets of DoFs."""
 
     def __init__(self, env, mission, seabed_depth_m: float):
         auv, batch, dt_s = env.auv, env.batch_size, env.dt_s
