@@ -8,6 +8,7 @@ import io
 import json
 import os
 import tempfile
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -61,7 +62,22 @@ def write_json(path: str | os.PathLike, obj: Any) -> Path:
 
 
 def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
-    return _atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+    """The file ``np.savez_compressed`` writes (a zip of ``NAME.npy`` entries, deflated; read by ``np.load``), at
+    zlib's fastest level: the long QL curves (10 runs x 1e7 episodes of float64) deflate several times faster than at
+    numpy's default level, into a file only slightly larger. Object arrays are refused (``np.load`` would not read
+    them back without pickle)."""
+    arrays = {name: np.asanyarray(a) for name, a in arrays.items()}
+    for name, a in arrays.items():
+        if a.dtype.hasobject:
+            raise ValueError(f"{name}: an object array ({a.dtype}); results hold numeric arrays only")
+
+    def write(f) -> None:
+        with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True) as z:
+            for name, a in arrays.items():
+                with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
+                    np.lib.format.write_array(entry, a, allow_pickle=False)
+
+    return _atomic_write(path, write)
 
 
 def save_torch(path: str | os.PathLike, obj: Any) -> Path:

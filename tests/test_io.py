@@ -29,6 +29,36 @@ def test_npz_and_torch(tmp_path):
     assert torch.load(tmp_path / "ck.pt")["w"].sum() == 2
 
 
+def test_npz_holds_what_savez_compressed_holds_deflated(tmp_path):
+    """The same entries, dtypes, shapes and bits as numpy's own compressed writer (read back by np.load, NaN and
+    -0.0 kept), each entry deflated (a repetitive curve takes far less than its raw bytes)."""
+    rng = np.random.default_rng(0)
+    arrays = {
+        "qlearning": np.where(rng.random((3, 5000)) < 0.1, np.nan, np.rint(rng.normal(100, 20, (3, 5000)))),
+        "gpomdp": np.array([[-0.0, 1.5, np.inf]]),
+        "counts": np.arange(7, dtype=np.int16).reshape(7, 1),
+    }
+    ours = io.write_npz(tmp_path / "ours.npz", **arrays)
+    np.savez_compressed(tmp_path / "numpy.npz", **arrays)
+    with np.load(ours) as a, np.load(tmp_path / "numpy.npz") as b:
+        assert sorted(a.files) == sorted(b.files) == sorted(arrays)
+        for k in arrays:
+            assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape
+            assert a[k].tobytes() == b[k].tobytes() == arrays[k].tobytes()
+    import zipfile
+
+    with zipfile.ZipFile(ours) as z:
+        info = z.getinfo("qlearning.npy")
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_DEFLATED}
+        assert info.compress_size < info.file_size / 4
+
+
+def test_npz_refuses_object_arrays(tmp_path):
+    with pytest.raises(ValueError, match="bad: an object array"):
+        io.write_npz(tmp_path / "o.npz", bad=np.array([{"a": 1}], dtype=object))
+    assert not (tmp_path / "o.npz").exists()
+
+
 @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002], ids=["022", "077", "002"])
 def test_written_files_get_open_s_permissions_not_the_temp_file_s(tmp_path, umask):
     """Results are readable by others under the usual umask 022 (0644), as open() would make them."""
