@@ -132,7 +132,8 @@ def measure(case: str, n: int, target_s: float, repeats: int, options: dict) -> 
         raise RuntimeError(f"{case} at N = {n}: the runs ended before the timing did (raise the episodes)")
     steps, best = max(timings, key=lambda t: t[0] / t[1])
     state = runner._state()
-    curves = tensor_bytes(state.pop("curves"))
+    state.pop("curves")  # (a checkpoint's: the slots started so far)
+    curves = tensor_bytes(runner._curves)  # the whole table the runner holds
     state_b = tensor_bytes(state)
     rss = rss_bytes() - rss0
     row = {

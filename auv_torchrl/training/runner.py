@@ -276,12 +276,32 @@ class BatchedRunner:
             "ep_count": self.ep_count,
             "ep_slot": self.ep_slot,
             "n_started": self.n_started,
-            "curves": self._curves,
+            "curves": self._saved_curves(),
             "step_count": self.step_count,
             "u": self._u,
             "wall_s": self.wall_s,
             "config": self._config(),
         }
+
+    def _saved_curves(self) -> torch.Tensor:
+        """The curve table as a checkpoint keeps it: the slots episodes have started in so far (no run writes a slot
+        at or past its ``n_started``: the rest are NaN) and the spare last column, ``[metrics, runs, used + 1]``; a
+        finished run's is the whole table. A long run's early checkpoints write a fraction of it."""
+        used = min(int(self.n_started.max()), self.episodes)
+        return torch.cat([self._curves[..., :used], self._curves[..., -1:]], -1)
+
+    def _loaded_curves(self, saved: torch.Tensor, path) -> torch.Tensor:
+        """The full table from a checkpoint's ``_saved_curves`` (NaN past the saved slots)."""
+        full = torch.full_like(self._curves, float("nan"))
+        used = saved.shape[-1] - 1
+        if saved.shape[:-1] != full.shape[:-1] or not 0 <= used <= self.episodes:
+            raise ValueError(
+                f"checkpoint {path}: curves of shape {list(saved.shape)}, expected [{full.shape[0]}, {full.shape[1]}, "
+                f"at most {self.episodes + 1}]; delete it, or run without --resume, to start over"
+            )
+        full[..., :used] = saved[..., :-1]
+        full[..., -1] = saved[..., -1]
+        return full
 
     def _config(self) -> dict:
         return {
@@ -325,7 +345,7 @@ class BatchedRunner:
         self.state = {k: v.clone() for k, v in state["state"].items()}
         for k in ("ep_len", "ep_sum", "ep_count", "ep_slot", "n_started"):
             setattr(self, k, state[k].clone())
-        self._curves = state["curves"].clone()
+        self._curves = self._loaded_curves(state["curves"], path)
         self.step_count, self._u, self.wall_s = state["step_count"], state["u"], state["wall_s"]
 
     def _step(self) -> None:
@@ -545,7 +565,11 @@ class BatchedRunner:
 
             # the C++ wrapper (the loop, its conds, the kernel calls) built apart from the kernels, at -O1: a cold
             # compile of a big learner's graph takes a third of the time, and the kernels are the same
-            wrapper.enter_context(inductor_config.patch(cpp_wrapper=True, cpp_wrapper_build_separate=True))
+            # compile_threads=1: no pool of compile workers (each a process importing torch), whose work here is
+            # none: the C++ wrapper's one build (wrapper, kernels, link) runs in this process
+            wrapper.enter_context(
+                inductor_config.patch(cpp_wrapper=True, cpp_wrapper_build_separate=True, compile_threads=1)
+            )
             # every runner of a process (a recipe's learners, a sweep worker's trials) compiles the same code
             # object with its own shapes: past dynamo's recompile limit (8) it would silently run eager
             wrapper.enter_context(

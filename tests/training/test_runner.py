@@ -152,6 +152,39 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, envs):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("envs", [1, 3])
+def test_a_checkpoint_keeps_the_started_slots_and_resumes_bit_for_bit_from_either_layout(tmp_path, envs):
+    """An early checkpoint keeps the curve slots episodes have started in and the spare column (no slot past a run's
+    n_started is ever written); the whole table (the layout before) resumes the same, bit for bit."""
+    full_runner, full = _run(4, envs=envs)
+    ck = tmp_path / "ck.pt"
+    r1, _ = _run(4, envs=envs, checkpoint=ck, until_step=123)
+    saved = torch.load(ck, weights_only=True)
+    used = int(r1.n_started.max())
+    assert used < r1.episodes and saved["curves"].shape == (1, 4, used + 1)
+    assert torch.isnan(r1._curves[..., used:-1]).all()  # what the checkpoint leaves out
+    torch.testing.assert_close(saved["curves"][..., :-1], r1._curves[..., :used], rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(saved["curves"][..., -1], r1._curves[..., -1], rtol=0, atol=0, equal_nan=True)
+    whole = tmp_path / "whole.pt"
+    torch.save({**saved, "curves": r1._curves.clone()}, whole)
+    for path in (ck, whole):
+        r2, rest = _run(4, envs=envs, checkpoint=path, resume=True)
+        assert rest.finished and rest.steps == full.steps
+        torch.testing.assert_close(rest.curves, full.curves, rtol=0, atol=0)
+        torch.testing.assert_close(r2._curves, full_runner._curves, rtol=0, atol=0, equal_nan=True)
+    finished = torch.load(ck, weights_only=True)["curves"]  # the final save of a finished run: the whole table
+    torch.testing.assert_close(finished, full_runner._curves, rtol=0, atol=0, equal_nan=True)
+
+
+def test_resume_refuses_curves_of_another_shape(tmp_path):
+    ck = tmp_path / "ck.pt"
+    _run(2, checkpoint=ck, until_step=10)
+    saved = torch.load(ck, weights_only=True)
+    torch.save({**saved, "curves": torch.zeros(1, 2, 42)}, ck)  # 41 slots: more than the 40 episodes
+    with pytest.raises(ValueError, match=f"{ck}: curves of shape \\[1, 2, 42\\]"):
+        _run(2, checkpoint=ck, resume=True)
+
+
 def test_resume_refuses_another_configuration_and_a_corrupted_checkpoint(tmp_path):
     ck = tmp_path / "ck.pt"
     _run(2, checkpoint=ck, until_step=10)
