@@ -565,11 +565,7 @@ class BatchedRunner:
 
             # the C++ wrapper (the loop, its conds, the kernel calls) built apart from the kernels, at -O1: a cold
             # compile of a big learner's graph takes a third of the time, and the kernels are the same
-            # compile_threads=1: no pool of compile workers (each a process importing torch), whose work here is
-            # none: the C++ wrapper's one build (wrapper, kernels, link) runs in this process
-            wrapper.enter_context(
-                inductor_config.patch(cpp_wrapper=True, cpp_wrapper_build_separate=True, compile_threads=1)
-            )
+            wrapper.enter_context(inductor_config.patch(cpp_wrapper=True, cpp_wrapper_build_separate=True))
             # every runner of a process (a recipe's learners, a sweep worker's trials) compiles the same code
             # object with its own shapes: past dynamo's recompile limit (8) it would silently run eager
             wrapper.enter_context(
