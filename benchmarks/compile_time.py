@@ -11,7 +11,7 @@ Each case runs in its own process with fresh inductor and extension caches (``TO
 without it a "cold" compile reuses the headers of an earlier one. The learner is built by its recipe's own
 ``make_env`` / ``make_runner`` at the full (library) preset, and ``BatchedRunner.run`` steps it: the first call
 (``until_step=fuse``: the compile and one call's steps), then ``--calls`` more calls, whose mean is the steady
-time of one call; ``compile_s`` = first call - steady call. The phases come from ``torch._dynamo.utils.compile_times``
+time of one call; ``compile_s`` = first call - steady call. The phases come from ``torch._dynamo.utils.compilation_time_metrics`` (what ``compile_times`` prints)
 (dynamo tracing, AOT, inductor's lowering and code generation, the C++ builds, the header precompilation).
 One thread (``OMP_NUM_THREADS=1``); results printed and written to ``benchmarks/results/compile_time.json``.
 """
@@ -71,7 +71,7 @@ def _child(case: str, calls: int, config: dict) -> dict:
         setattr(owner, leaf, v)
     builds = _trace_builds()
     torch.set_num_threads(1)
-    recipe_name, learner = case.split("/")
+    learner = case.split("/")[1]
     module, overrides = CASES[case]
     recipe = importlib.import_module(module)
     args = select_preset(recipe.Args(**overrides), recipe.PRESETS)
@@ -103,7 +103,8 @@ def _child(case: str, calls: int, config: dict) -> dict:
 
 def _trace_builds() -> list:
     """Record each g++ call inductor makes (``cpp_builder.run_compile_cmd``, looked up at call time): what it builds
-    (the ``-o`` target's kind: a precompiled header, the wrapper, the kernels, the link, an ISA probe), its -O level
+    (the ``-o`` target's kind: "header" a precompiled header, "wrapper" the C++ wrapper's object or its link with the
+    kernels, "kernels", "so" a library from one source: inductor's vec-ISA probes), its -O level
     and seconds. Timing only: the command runs unchanged."""
     import shlex
 
@@ -125,7 +126,7 @@ def _trace_builds() -> list:
             if "main" in name
             else "kernels"
             if "optimized" in name
-            else "link"
+            else "so"  # a library built from one source in one call: the vec-ISA probes
             if name.endswith(".so")
             else name
         )
