@@ -10,9 +10,10 @@ Each case runs in its own process with fresh inductor and extension caches (``TO
 (the C++ wrapper's and the kernels' prefix, ~150 MB each) under the temporary folder whatever its cache folder, so
 without it a "cold" compile reuses the headers of an earlier one. The learner is built by its recipe's own
 ``make_env`` / ``make_runner`` at the full (library) preset, and ``BatchedRunner.run`` steps it: the first call
-(``until_step=fuse``: the compile and one call's steps), then ``--calls`` more calls, whose mean is the steady
-time of one call; ``compile_s`` = first call - steady call. The phases come from ``torch._dynamo.utils.compilation_time_metrics`` (what ``compile_times`` prints)
-(dynamo tracing, AOT, inductor's lowering and code generation, the C++ builds, the header precompilation).
+(``until_step=fuse``: the compile and one call's steps), then ``--calls`` more calls, whose median is the steady
+time of one call; ``compile_s`` = first call - steady call. The phases come from dynamo's
+``compilation_time_metrics`` (what ``torch._dynamo.utils.compile_times`` prints: dynamo tracing, AOT, inductor's
+lowering and code generation, the C++ builds), and each g++ call is timed (``_trace_builds``).
 One thread (``OMP_NUM_THREADS=1``); results printed and written to ``benchmarks/results/compile_time.json``.
 """
 
