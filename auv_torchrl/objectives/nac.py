@@ -20,9 +20,9 @@ SHERMAN_MORRISON = "sherman_morrison"
 SOLVERS = ("ridge", "lu", SHERMAN_MORRISON)
 KERNELS = ("fused", "torch")
 MAINTAIN_EVERY = 1000
+"""``NACLoss``'s default ``maintain_every``: transitions between refactorisations of the Sherman-Morrison inverse."""
 FISHER_RATE_TABLE = 1 << 16
 """``NACLoss(max_kl=)``: the running Fisher's weights are tabulated where 1 / fisher_rate is at most this many."""
-"""``NACLoss``'s default ``maintain_every``: transitions between refactorisations of the Sherman-Morrison inverse."""
 
 
 def _kept(A, b, tau, good, keep, *rank_one):
