@@ -65,7 +65,7 @@ class BarycentricInterpolator(nn.Module):
         self.register_buffer("_strides", strides, persistent=False)
         corners = torch.cartesian_prod(*[torch.tensor([0, 1])] * self.in_features).reshape(-1, self.in_features)
         self.register_buffer("_corners", corners, persistent=False)
-        self._corner_list = corners.tolist()
+        self._corner_list, self._stride_list = corners.tolist(), strides.tolist()  # (Python ints: _corners_of's loops)
 
     def nodes(self) -> list[torch.Tensor]:
         return [getattr(self, f"nodes_{d}") for d in range(self.in_features)]
@@ -86,12 +86,11 @@ class BarycentricInterpolator(nn.Module):
             i = intervals_passed(g, xd)  # the cell: searchsorted(right) - 1, clamped
             frac.append((xd - g[i]) / (g[i + 1] - g[i]))
             idx.append(i)
-        strides = [math.prod(self.grid_shape[d + 1 :]) for d in range(self.in_features)]
         flat, weight = [], []
         for corner in self._corner_list:
             f, w = None, None
             for d, c in enumerate(corner):
-                fd = (idx[d] + c) * strides[d]
+                fd = (idx[d] + c) * self._stride_list[d]
                 wd = frac[d] if c else 1 - frac[d]
                 f, w = (fd, wd) if f is None else (f + fd, w * wd)
             flat.append(f)
