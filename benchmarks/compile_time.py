@@ -29,16 +29,16 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CASES = {  # recipe/learner: (recipe module, Args overrides beyond the library preset)
-    "cartpole/gpomdp": ("cartpole", {}),
-    "cartpole/nac": ("cartpole", {}),
-    "cable_tracking_sim/gpomdp_ann": ("cable_tracking_sim", {}),
-    "cable_tracking_sim/gpomdp_barycentric": ("cable_tracking_sim", {}),
-    "mountain_car/gpomdp": ("mountain_car", {}),
-    "mountain_car/qlearning": ("mountain_car", {}),
-    "two_step/nac": ("two_step", {}),
-    "two_step/gpomdp": ("two_step", {}),
-}
+CASES = (  # recipe/learner: the recipe module and the learner's name in it, at the full (library) preset
+    "cartpole/gpomdp",
+    "cartpole/nac",
+    "cable_tracking_sim/gpomdp_ann",
+    "cable_tracking_sim/gpomdp_barycentric",
+    "mountain_car/gpomdp",
+    "mountain_car/qlearning",
+    "two_step/nac",
+    "two_step/gpomdp",
+)
 # the compile_times phases shown (dynamo_timed names, torch 2.13), in the order they happen
 PHASES = {
     "_compile.compile_inner": "dynamo (all)",
@@ -72,10 +72,9 @@ def _child(case: str, calls: int, config: dict) -> dict:
         setattr(owner, leaf, v)
     builds = _trace_builds()
     torch.set_num_threads(1)
-    learner = case.split("/")[1]
-    module, overrides = CASES[case]
+    module, learner = case.split("/")
     recipe = importlib.import_module(module)
-    args = select_preset(recipe.Args(**overrides), recipe.PRESETS)
+    args = select_preset(recipe.Args(), recipe.PRESETS)
     runner = recipe.make_runner(args, learner, recipe.make_env(args, learner))
     t0 = time.perf_counter()
     runner.run(until_step=runner.fuse)
@@ -187,7 +186,7 @@ def _parse_config(items: list[str]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
     ap.add_argument("--calls", type=int, default=5, help="steady calls after the first")
     ap.add_argument("--config", nargs="*", default=[], help="inductor config KEY=VALUE (JSON) for the child")
     ap.add_argument("--warm-headers", action="store_true", help="keep the machine's precompiled headers")

@@ -24,9 +24,9 @@ def test_every_case_names_a_recipe_learner():
     import sys
 
     sys.path.insert(0, str(BENCH.parent / "recipes"))
-    for case, (module, _) in compile_time.CASES.items():
+    for case in compile_time.CASES:
+        module, learner = case.split("/")
         recipe = importlib.import_module(module)
-        learner = case.split("/")[1]
         names = getattr(recipe, "LEARNERS", None) or getattr(recipe, "APPROXIMATORS", None)
         names = names or tuple(recipe.STEP1_LEARNERS)
         assert learner in names, case
