@@ -35,7 +35,8 @@ from auv_torchrl.envs.cable_tracking.references import mean_returns, proportiona
 from auv_torchrl.modules import ANN, GaussianHead, PolicyActor
 from auv_torchrl.objectives import GPOMDPLoss
 from auv_torchrl.training.cable import barycentric_sub_policies
-from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, runner_options, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, runner_options, select_preset
+from auv_torchrl.training.parallel import run_learners
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -85,6 +86,9 @@ class Args:
     """batched steps between checkpoints"""
     progress: bool = True
     """tqdm progress bars"""
+    jobs: int = 0
+    """processes stepping the independent learners side by side, one torch thread each (parallel.run_learners); 0:
+    the machine's cores, capped by the learners; 1: one after another in this process"""
 
 
 QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
@@ -144,15 +148,14 @@ def make_runner(args: Args, name: str, env: CableTrackingEnv, **options) -> Batc
 
 def train(args: Args) -> tuple[dict[str, AlgoResult], dict[str, float], str]:
     """Both approximators' learning curves, the reference levels and what was run."""
-    env = make_env(args)
     refs = {
         "proportional controller": mean_returns(proportional_action, args.reference_starts, args.seed)["reward"],
         "no action": mean_returns(zero_action, args.reference_starts, args.seed)["reward"],
     }
     results, walls, steps = {}, {}, {}
+    done = run_learners(args, APPROXIMATORS, make_runner, make_env, jobs=args.jobs, local="gpomdp_barycentric")
     for name in APPROXIMATORS:
-        runner = make_runner(args, name, env)
-        res = run_learner(runner, args, name)
+        runner, res = done[name]
         walls[name], steps[name] = runner.wall_s, res.steps  # stepping time, summed over resumed sessions
         results[name] = AlgoResult(
             res.curves.numpy(),

@@ -43,7 +43,8 @@ from auv_torchrl.envs import references
 from auv_torchrl.envs.cartpole import CartPoleEnv
 from auv_torchrl.modules import LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
-from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, runner_options, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, runner_options, select_preset
+from auv_torchrl.training.parallel import run_learners
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -115,6 +116,9 @@ class Args:
     """batched steps between checkpoints"""
     progress: bool = True
     """tqdm progress bars"""
+    jobs: int = 0
+    """processes stepping the independent learners side by side, one torch thread each (parallel.run_learners); 0:
+    the machine's cores, capped by the learners; 1: one after another in this process"""
 
 
 QUICK = dict(runs=4, episodes=60, reference_starts=4000, compile=False)
@@ -228,10 +232,10 @@ def main(args: Args) -> dict:
 
     k_lqr = torch.as_tensor(references.cartpole_lqr(env)[0], dtype=torch.float32)
     results, walls = {}, {}
+    done = run_learners(args, LEARNERS, make_runner, make_env, jobs=args.jobs, local="nac")  # NAC: the longer
     for name in LEARNERS:
-        runner = make_runner(args, name, env)
+        runner, res = done[name]
         loss = runner.learners[0].loss
-        res = run_learner(runner, args, name)
         walls[name] = (runner.wall_s, res.steps)
         K = loss.actor_network.policy.K.detach()[:, 0]
         notes = (

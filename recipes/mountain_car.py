@@ -40,7 +40,8 @@ from auv_torchrl.envs import references
 from auv_torchrl.envs.mountain_car import P_MAX, P_MIN, V_MAX, V_MIN, MountainCarEnv
 from auv_torchrl.modules import ANN, PolicyActor, SoftmaxHead
 from auv_torchrl.objectives import GPOMDPLoss
-from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, runner_options, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, runner_options, select_preset
+from auv_torchrl.training.parallel import run_learners
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, write_results
 from auv_torchrl.training.runner import BatchedRunner, Learner, init_streams
@@ -106,6 +107,9 @@ class Args:
     """batched steps between checkpoints"""
     progress: bool = True
     """tqdm progress bars"""
+    jobs: int = 0
+    """processes stepping the independent learners side by side, one torch thread each (parallel.run_learners); 0:
+    the machine's cores, capped by the learners; 1: one after another in this process"""
     algos: str = "gpomdp,qlearning"
     """algorithms to run (comma-separated); run them in separate processes with the same --out,
     then once more with all of them and --resume to write the joint report from the checkpoints"""
@@ -221,9 +225,10 @@ def main(args: Args) -> dict:
     if unknown:
         raise ValueError(f"algos: unknown {sorted(unknown)}, expected some of {sorted(THESIS)}")
     results, runs = {}, {}
+    local = "qlearning" if "qlearning" in algos else algos[0]  # QL: the longer
+    done = run_learners(args, algos, make_runner, make_env, jobs=args.jobs, local=local)
     for name in algos:
-        runner = make_runner(args, name, env if name == "qlearning" else make_env(args, name))
-        res = run_learner(runner, args, name)
+        runner, res = done[name]
         if not res.finished:
             raise RuntimeError(f"{name}: stopped before every run had its episodes")
         runs[name] = runner

@@ -50,8 +50,9 @@ from auv_torchrl.export import export_policy
 from auv_torchrl.modules import GaussianHead, LinearGaussian, PolicyActor, QuadraticFeatures
 from auv_torchrl.objectives import GPOMDPLoss, NACLoss
 from auv_torchrl.training.cable import DOFS, sub_policy_mesh
-from auv_torchrl.training.cli import apply_preset, parse_args, run_learner, runner_options, select_preset
+from auv_torchrl.training.cli import apply_preset, parse_args, runner_options, select_preset
 from auv_torchrl.training.long_run import long_runs, select_run
+from auv_torchrl.training.parallel import run_learners
 from auv_torchrl.training.plots import plot_learning_curves
 from auv_torchrl.training.report import AlgoResult, is_full_run, register_algorithms, write_results
 from auv_torchrl.training.runner import STEPS, BatchedRunner, Learner, init_streams
@@ -117,6 +118,10 @@ class Args:
     """batched steps between step-2 checkpoints (a long run with vision is slow: eager rendering and detection)"""
     progress: bool = True
     """tqdm progress bars"""
+    jobs: int = 0
+    """processes stepping the independent learners side by side, one torch thread each (parallel.run_learners); 0:
+    the machine's cores, capped by step 1's two learners (step 2 runs after them); 1: one after another in this
+    process"""
     preset: str = "library"
     """"library": the thesis's algorithms with the changes in LIBRARY (NAC's KL trust region, ...);
     "thesis": the thesis's settings (the field defaults). Explicit flags override"""
@@ -337,12 +342,20 @@ def make_runner(args: Args, name: str, env: CableTrackingEnv, **options) -> Batc
 
 def step1(args: Args, out: Path):
     """NAC and GPOMDP sub-policies in the simulator; returns the per-DoF curves and the NAC losses' states."""
-    env = make_env(args, "nac")  # one simulator for both learners
     curves, learners, walls = {}, {}, {}
+    done = run_learners(
+        args,
+        STEP1_LEARNERS,
+        make_runner,
+        make_env,
+        jobs=args.jobs,
+        local="nac",  # the longer
+        checkpoints={a: f"step1_{a}" for a in STEP1_LEARNERS},
+        labels={a: f"step 1 {a}" for a in STEP1_LEARNERS},
+    )
     for algo in STEP1_LEARNERS:
-        runner = make_runner(args, algo, env)
+        runner, res = done[algo]
         learners[algo] = runner.learners
-        res = run_learner(runner, args, f"step1_{algo}", label=f"step 1 {algo}")
         walls[algo] = runner.wall_s  # stepping time, summed over resumed sessions
         curves |= {f"{algo}_{d}": c.numpy() for d, c in res.metrics.items()}
     return curves, {d: L.loss.state_dict() for d, L in zip(DOFS, learners["nac"])}, walls

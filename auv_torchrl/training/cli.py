@@ -120,15 +120,17 @@ def recipe_logger(args, exp_name: str):
     return make_logger(getattr(args, LOG, "none"), Path(args.out) / "logs", exp_name)
 
 
-def run_learner(runner, args, name: str, label: str | None = None):
+def run_learner(runner, args, name: str, label: str | None = None, progress: bool | None = None):
     """``runner.run`` as a recipe runs its learner ``name``: checkpoint ``args.out/checkpoints/NAME.pt`` every
     ``args.checkpoint_every`` steps, ``--resume``, a tqdm bar labelled ``label`` (default ``name``) when
-    ``args.progress``, and ``recipe_logger(args, name)``. Returns the runner's result."""
+    ``progress`` (default ``args.progress``), and ``recipe_logger(args, name)``. Returns the runner's result.
+    A recipe's independent learners side by side: ``parallel.run_learners``."""
+    progress = args.progress if progress is None else progress
     return runner.run(
         checkpoint=Path(args.out) / "checkpoints" / f"{name}.pt",
         checkpoint_every=args.checkpoint_every,
         resume=args.resume,
-        progress=(label or name) if args.progress else False,
+        progress=(label or name) if progress else False,
         logger=recipe_logger(args, name),
     )
 
