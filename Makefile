@@ -14,6 +14,10 @@ RECIPES := identification mountain_car cable_tracking_sim cartpole policy_gradie
 DEMO_ORDER := mountain_car two_step cable_tracking_sim policy_gradients cartpole vision identification mission
 # Recipes run side by side (each steps on one torch thread); JOBS=1 runs them one after another.
 JOBS ?= 2
+# The recipes whose independent learners can step in processes of their own (--jobs, training/parallel.py): with
+# JOBS lanes filling the cores each steps them one after another (--jobs 1); with JOBS=1 they use the cores (0).
+PARALLEL_RECIPES := mountain_car cable_tracking_sim cartpole two_step
+RECIPE_JOBS ?= $(if $(filter 1,$(JOBS)),0,1)
 
 .PHONY: setup lint test demo $(addprefix demo-,$(RECIPES)) bench clean
 
@@ -43,7 +47,8 @@ demo: $(STAMP)
 $(addprefix demo-,$(RECIPES)): demo-%: $(STAMP)
 	@echo "== recipes/$*.py ($(PRESET)) -> $(OUT)/$* (log $(OUT)/$*.log)"
 	@start=$$(date +%s); \
-	if $(PY) recipes/$*.py $(if $(filter quick,$(PRESET)),--quick,) --out $(OUT)/$* > $(OUT)/$*.log 2>&1; \
+	if $(PY) recipes/$*.py $(if $(filter quick,$(PRESET)),--quick,) $(if $(filter $*,$(PARALLEL_RECIPES)),--jobs \
+	$(RECIPE_JOBS),) --out $(OUT)/$* > $(OUT)/$*.log 2>&1; \
 	then echo "   recipes/$*.py done in $$(( $$(date +%s) - start )) s"; \
 	else echo "!! recipes/$*.py failed (log $(OUT)/$*.log):"; tail -n 20 $(OUT)/$*.log; exit 1; fi
 

@@ -91,7 +91,8 @@ class Args:
     the machine's cores, capped by the learners; 1: one after another in this process"""
 
 
-QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False)
+# jobs=1: a quick learner steps for seconds, less than a worker's start-up (a fresh interpreter's imports)
+QUICK = dict(runs=3, episodes=20, reference_starts=64, compile=False, jobs=1)
 LIBRARY = dict(baseline=-1.0, baseline_rate=1e-3, sigma2=0.3, init_bound=0.0, divisions=5)  # issue 10, EVIDENCE
 PRESETS = {"thesis": {}, "library": LIBRARY}
 RECORDS = Path(__file__).resolve().parent / "records"  # each preset's last full run (report.record_path)

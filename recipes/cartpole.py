@@ -121,7 +121,8 @@ class Args:
     the machine's cores, capped by the learners; 1: one after another in this process"""
 
 
-QUICK = dict(runs=4, episodes=60, reference_starts=4000, compile=False)
+# jobs=1: a quick learner steps for seconds, less than a worker's start-up (a fresh interpreter's imports)
+QUICK = dict(runs=4, episodes=60, reference_starts=4000, compile=False, jobs=1)
 # --preset library: issue 10's changes
 LIBRARY = dict(nac_gamma=0.995, nac_max_kl=1e-5, start="scaled", nac_noise_features=True, nac_lmbda=0.95)
 PRESETS = {"thesis": {}, "library": LIBRARY}

@@ -125,6 +125,7 @@ QUICK = dict(
     reference_starts=4000,
     vi_grid=101,
     compile=False,
+    jobs=1,  # jobs=1: a quick learner steps for seconds, less than a worker's start-up (a fresh interpreter's imports)
 )
 LIBRARY = dict(baseline=-1.0, scaled_inputs=True, alpha=0.01)  # --preset library: the variant that learns
 PRESETS = {"thesis": {}, "library": LIBRARY}

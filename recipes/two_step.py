@@ -149,6 +149,7 @@ QUICK = dict(
     compile=False,
     sweep_altitudes="0.6,1.2",
     sweep_runs=1,
+    jobs=1,  # jobs=1: a quick learner steps for seconds, less than a worker's start-up (a fresh interpreter's imports)
 )
 LIBRARY = dict(nac_max_kl=1e-5, nac_init="positive")  # --preset library: issue 10's changes (EVIDENCE)
 PRESETS = {"thesis": {}, "library": LIBRARY}

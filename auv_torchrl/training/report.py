@@ -250,7 +250,7 @@ RECORD_KEYS = ("recipe", "preset", "date", "commit", "command", "runs", "episode
 RECORD_RESULT_KEYS = ("metric", "final_mean", "final_ci95", "episodes_to_converge")
 
 
-RUN_FLAGS = frozenset({"out", "preset", "resume", "progress", "log", "compile", "checkpoint_every"})
+RUN_FLAGS = frozenset({"out", "preset", "resume", "progress", "log", "compile", "checkpoint_every", "jobs"})
 """The fields that say where and how a recipe runs, not what: setting them keeps a run a full run of its preset."""
 
 
