@@ -68,12 +68,13 @@ def _checkpoint(args, name: str) -> Path:
 
 def _work(conn, make_runner, make_env, args, name: str, checkpoint: str, label: str) -> None:
     """A worker process: learner ``name`` on one torch thread, checkpointing and resuming as ``run_learner`` does;
-    sends ``None`` when done, else the traceback's text."""
+    sends ``(stepping seconds, batched steps)`` when done, else the traceback's text."""
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C reaches the parent, which terminates the workers
         torch.set_num_threads(1)
-        run_learner(_build(make_runner, make_env, args, name), args, checkpoint, label, progress=False)
-        conn.send(None)
+        runner = _build(make_runner, make_env, args, name)
+        run_learner(runner, args, checkpoint, label, progress=False)
+        conn.send((runner.wall_s, runner.step_count))
     except BaseException:  # the parent raises it, naming the learner
         conn.send(traceback.format_exc())
     finally:
@@ -105,22 +106,27 @@ class _Workers:
         self.failure: WorkerError | None = None
         self.lock = threading.Lock()
         self.local_running = False
+        self.stopping = False  # set by stop: no worker starts after it
         self.thread = threading.Thread(target=self._watch, daemon=True)
 
     def _start_next(self) -> None:
-        while self.pending and len(self.running) < self.slots:
-            name = self.pending.pop(0)
-            recv, send = self.ctx.Pipe(duplex=False)
-            p = self.ctx.Process(
-                target=_work,
-                args=(send, *self.spec, name, self.checkpoints[name], self.labels[name]),
-                name=f"learner {name}",
-                daemon=True,
-            )
-            p.start()
-            send.close()  # the parent's copy: a worker that dies closes the last one, so recv raises EOFError
-            self.running[recv] = (name, p)
-            tqdm.write(f"learner {name}: stepping in worker process {p.pid}", file=sys.stderr)
+        with self.lock:
+            while self.pending and len(self.running) < self.slots and not self.stopping:
+                self._start(self.pending.pop(0))
+
+    def _start(self, name: str) -> None:
+        """Spawn learner ``name``'s worker (under ``lock``)."""
+        recv, send = self.ctx.Pipe(duplex=False)
+        p = self.ctx.Process(
+            target=_work,
+            args=(send, *self.spec, name, self.checkpoints[name], self.labels[name]),
+            name=f"learner {name}",
+            daemon=True,
+        )
+        p.start()
+        send.close()  # the parent's copy: a worker that dies closes the last one, so recv raises EOFError
+        self.running[recv] = (name, p)
+        tqdm.write(f"learner {name}: stepping in worker process {p.pid}", file=sys.stderr)
 
     def _reap(self, conn) -> None:
         name, p = self.running.pop(conn)
@@ -132,9 +138,10 @@ class _Workers:
         else:
             p.join()
         conn.close()
-        if message is None:
+        if isinstance(message, tuple):
             self.done.append(name)
-            tqdm.write(f"learner {name}: done in worker process {p.pid}", file=sys.stderr)
+            wall, steps = message
+            tqdm.write(f"learner {name}: done in worker process {p.pid} ({wall:.0f} s, {steps} steps)", file=sys.stderr)
         else:
             self.failure = WorkerError(f"learner {name!r} failed in its worker process:\n{message}")
 
@@ -156,7 +163,10 @@ class _Workers:
 
     def stop(self) -> None:
         """Terminate the workers still running (after a failure or an interrupt)."""
-        for _, p in list(self.running.values()):
+        with self.lock:
+            self.stopping = True
+            running = list(self.running.values())
+        for _, p in running:
             if p.is_alive():
                 p.terminate()
             p.join()
