@@ -1,12 +1,12 @@
 """One fused CPU op for the Sherman-Morrison LSTD-Q(lambda) solve (thesis 2.8.4, Algorithm 10, eqs. 2.50-2.51).
 
 ``torch.ops.auv_torchrl.lstdq_sm_step`` does, per run and in one pass over its D x D matrices (in L1), what
-``LSTDQ(solver="sherman_morrison", kernel="torch")`` does with ~15 batched torch ops: from A and A^-1 before the
-transition and its accumulated z, d, b, the Sherman-Morrison update of A^-1 for A + z d^T with its tiny-
-denominator test, and tau = (A + z d^T)^-1 b with one step of iterative refinement and the drift test. It returns
-vectors only (u, v with (A + z d^T)^-1 = A^-1 - u v^T, tau, good): the new matrices stay in L1, and the caller
-writes A and A^-1 itself in the pass that forgets them (eq. 2.53) and merges a refactorised inverse, so no D x D
-output is allocated and copied per step. The op is functional (torch 2.13 cannot functionalise a mutating custom
+``LSTDQ(solver="sherman_morrison", kernel="torch")`` does with ~15 batched torch ops: from A and the kept inverse
+M = c A^-1 (``LSTDQ.A_inv``, ``inv_scale`` c) before the transition and its accumulated z, d, b, the Sherman-
+Morrison update of M for A + z d^T with its tiny-denominator test, and tau = (A + z d^T)^-1 b with one step of
+iterative refinement and the drift test. It returns vectors only (u, v with c (A + z d^T)^-1 = M - u v^T, tau,
+good): the new matrices stay in L1, and the caller writes A and M itself in the pass that forgets A (eq. 2.53) and
+merges a refactorised inverse, so no D x D output is allocated and copied per step. The op is functional (torch 2.13 cannot functionalise a mutating custom
 op inside a ``while_loop`` body). The trace and b, the refactorisation branch and the angle gate stay in torch.
 
 The op is C++ (float64, CPU), built on first use by ``torch.utils.cpp_extension.load`` into the torch extensions
@@ -102,8 +102,8 @@ inline void matvec(double* __restrict__ y, const double* M, const double* MT, co
 }
 
 template <int64_t DD>
-void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const bool* pok, const double* pz,
-          const double* pd, const double* pb, double* pvec, bool* pgood, double rtol, double drift) {
+void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const bool* pok, const double* pc,
+          const double* pz, const double* pd, const double* pb, double* pvec, bool* pgood, double rtol, double drift) {
   const int64_t D = DD ? DD : Drt;
   constexpr bool rows = DD > 0 && DD % 4 == 0;  // row-major products; else through the transposes AT, AiT
   std::vector<double> work(4 * D * D + 2 * D);
@@ -111,7 +111,7 @@ void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const boo
   double* Az = res + D;
   for (int64_t n = 0; n < N; ++n) {
     const double *Ao = pA + n * D * D, *Aio = pAi + n * D * D, *zn = pz + n * D, *dn = pd + n * D;
-    const double* bn = pb + n * D;
+    const double *bn = pb + n * D, c = pc[n];
     double *u = pvec + 3 * n * D, *v = u + D, *t = v + D;
     // eq. 2.51's A + z d^T (and its transpose), in L1 only: the caller accumulates A itself
     for (int64_t i = 0; i < D; ++i) {
@@ -125,13 +125,14 @@ void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const boo
     if constexpr (!rows)
       for (int64_t i = 0; i < D; ++i)
         for (int64_t j = 0; j < D; ++j) AiT[j * D + i] = Aio[i * D + j];
-    // Sherman-Morrison: u = A^-1 z, v = A^-T d, s = d . u, A^-1 <- A^-1 - u v^T / (1 + s)
+    // Sherman-Morrison on the kept M = c A^-1: u = M z, v = M^T d, s = d . u (c times d^T A^-1 z),
+    // M <- M - u v^T / (c + s), which is c (A + z d^T)^-1
     matvec<DD>(u, Aio, AiT, zn, D);
     matvec_t<DD>(v, Aio, dn, D);
     double s = 0.0;
     for (int64_t i = 0; i < D; ++i) s += dn[i] * u[i];
-    const double den = 1.0 + s;
-    const bool ok = pok[n] && std::abs(den) > rtol * (1.0 + std::abs(s)) && std::isfinite(den);
+    const double den = c + s;
+    const bool ok = pok[n] && c > 0.0 && std::abs(den) > rtol * (c + std::abs(s)) && std::isfinite(den);
     const double dv = ok ? den : 1.0;
     for (int64_t j = 0; j < D; ++j) v[j] /= dv;
     for (int64_t i = 0; i < D; ++i) {
@@ -143,8 +144,9 @@ void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const boo
 #pragma omp simd
         for (int64_t i = 0; i < D; ++i) AiT[j * D + i] -= u[i] * v[j];  // the same numbers, transposed
       }
-    // tau = A^-1 b, refined once: tau += A^-1 (b - A tau); good = ok, finite, |correction| <= drift |tau|
+    // tau = A^-1 b = M b / c, refined once: tau += M (b - A tau) / c; good = ok, finite, |correction| <= drift |tau|
     matvec<DD>(t, Ai, AiT, bn, D);
+    for (int64_t i = 0; i < D; ++i) t[i] /= c;
     matvec<DD>(Az, An, AT, t, D);
     for (int64_t i = 0; i < D; ++i) res[i] = bn[i] - Az[i];
     double* delta = Az;  // (Az is read)
@@ -152,6 +154,7 @@ void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const boo
     bool finite = true;
     double dn2 = 0.0, tn2 = 0.0;
     for (int64_t i = 0; i < D; ++i) {
+      delta[i] /= c;
       t[i] += delta[i];
       finite = finite && std::isfinite(t[i]);
       dn2 += delta[i] * delta[i];
@@ -165,16 +168,17 @@ void runs(int64_t N, int64_t Drt, const double* pA, const double* pAi, const boo
 // next to the same phase of the other R - 1 runs, so their dependency chains (the products' sums, the dot products,
 // the divisions) overlap; every run's arithmetic is the same, in the same order, as runs()'s.
 template <int64_t D, int R>
-inline void lockstep(int64_t n0, const double* pA, const double* pAi, const bool* pok, const double* pz,
-                     const double* pd, const double* pb, double* pvec, bool* pgood, double rtol, double drift) {
+inline void lockstep(int64_t n0, const double* pA, const double* pAi, const bool* pok, const double* pc,
+                     const double* pz, const double* pd, const double* pb, double* pvec, bool* pgood, double rtol,
+                     double drift) {
   alignas(64) double An[R][D * D], Ai[R][D * D], res[R][D], Az[R][D];
   const double *Ao[R], *Aio[R], *zn[R], *dn[R], *bn[R];
-  double *u[R], *v[R], *t[R], s[R], dv[R], dn2[R], tn2[R];
+  double *u[R], *v[R], *t[R], s[R], c[R], dv[R], dn2[R], tn2[R];
   bool ok[R], finite[R];
   for (int r = 0; r < R; ++r) {
     const int64_t n = n0 + r;
     Ao[r] = pA + n * D * D, Aio[r] = pAi + n * D * D, zn[r] = pz + n * D, dn[r] = pd + n * D, bn[r] = pb + n * D;
-    u[r] = pvec + 3 * n * D, v[r] = u[r] + D, t[r] = v[r] + D;
+    u[r] = pvec + 3 * n * D, v[r] = u[r] + D, t[r] = v[r] + D, c[r] = pc[n];
   }
   for (int r = 0; r < R; ++r)
     for (int64_t i = 0; i < D; ++i) {
@@ -188,8 +192,8 @@ inline void lockstep(int64_t n0, const double* pA, const double* pAi, const bool
   for (int64_t i = 0; i < D; ++i)
     for (int r = 0; r < R; ++r) s[r] += dn[r][i] * u[r][i];
   for (int r = 0; r < R; ++r) {
-    const double den = 1.0 + s[r];
-    ok[r] = pok[n0 + r] && std::abs(den) > rtol * (1.0 + std::abs(s[r])) && std::isfinite(den);
+    const double den = c[r] + s[r];
+    ok[r] = pok[n0 + r] && c[r] > 0.0 && std::abs(den) > rtol * (c[r] + std::abs(s[r])) && std::isfinite(den);
     dv[r] = ok[r] ? den : 1.0;
   }
   for (int r = 0; r < R; ++r)
@@ -200,6 +204,8 @@ inline void lockstep(int64_t n0, const double* pA, const double* pAi, const bool
       for (int64_t j = 0; j < D; ++j) Ai[r][i * D + j] = Aio[r][i * D + j] - u[r][i] * v[r][j];
     }
   for (int r = 0; r < R; ++r) matvec_rows<D>(t[r], Ai[r], bn[r]);
+  for (int r = 0; r < R; ++r)
+    for (int64_t i = 0; i < D; ++i) t[r][i] /= c[r];
   for (int r = 0; r < R; ++r) matvec_rows<D>(Az[r], An[r], t[r]);
   for (int r = 0; r < R; ++r)
     for (int64_t i = 0; i < D; ++i) res[r][i] = bn[r][i] - Az[r][i];
@@ -207,6 +213,7 @@ inline void lockstep(int64_t n0, const double* pA, const double* pAi, const bool
   for (int r = 0; r < R; ++r) finite[r] = true, dn2[r] = 0.0, tn2[r] = 0.0;
   for (int64_t i = 0; i < D; ++i)
     for (int r = 0; r < R; ++r) {
+      Az[r][i] /= c[r];
       t[r][i] += Az[r][i];
       finite[r] = finite[r] && std::isfinite(t[r][i]);
       dn2[r] += Az[r][i] * Az[r][i];
@@ -216,12 +223,13 @@ inline void lockstep(int64_t n0, const double* pA, const double* pAi, const bool
 }
 
 template <int64_t D>
-void runs_lockstep(int64_t N, const double* pA, const double* pAi, const bool* pok, const double* pz,
-                   const double* pd, const double* pb, double* pvec, bool* pgood, double rtol, double drift) {
+void runs_lockstep(int64_t N, const double* pA, const double* pAi, const bool* pok, const double* pc,
+                   const double* pz, const double* pd, const double* pb, double* pvec, bool* pgood, double rtol,
+                   double drift) {
   constexpr int R = 2;
   int64_t n = 0;
-  for (; n + R <= N; n += R) lockstep<D, R>(n, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift);
-  for (; n < N; ++n) lockstep<D, 1>(n, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift);
+  for (; n + R <= N; n += R) lockstep<D, R>(n, pA, pAi, pok, pc, pz, pd, pb, pvec, pgood, rtol, drift);
+  for (; n < N; ++n) lockstep<D, 1>(n, pA, pAi, pok, pc, pz, pd, pb, pvec, pgood, rtol, drift);
 }
 
 using torch::stable::Tensor;
@@ -253,17 +261,19 @@ Tensor empty_cpu(const std::vector<int64_t>& shape, int32_t dtype) {
   return Tensor(handle);
 }
 
-std::tuple<Tensor, Tensor> lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, Tensor z, Tensor d, Tensor b,
-                                         double rtol, double drift) {
+std::tuple<Tensor, Tensor> lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, Tensor inv_scale, Tensor z,
+                                         Tensor d, Tensor b, double rtol, double drift) {
   TORCH_CHECK_VALUE(z.dim() >= 1, "z: expected [*B, D], got a 0-d tensor");
   const int64_t D = z.size(-1), N = D ? z.numel() / D : 0;
   check(A, "A", ScalarType::Double, N * D * D);
   check(A_inv, "A_inv", ScalarType::Double, N * D * D);
   check(inv_ok, "inv_ok", ScalarType::Bool, N);
+  check(inv_scale, "inv_scale", ScalarType::Double, N);
   check(z, "z", ScalarType::Double, N * D);
   check(d, "d", ScalarType::Double, N * D);
   check(b, "b", ScalarType::Double, N * D);
-  const Tensor Ac = dense(A), Aic = dense(A_inv), okc = dense(inv_ok), zc = dense(z), dc = dense(d), bc = dense(b);
+  const Tensor Ac = dense(A), Aic = dense(A_inv), okc = dense(inv_ok), cc = dense(inv_scale), zc = dense(z);
+  const Tensor dc = dense(d), bc = dense(b);
   std::vector<int64_t> shape(z.sizes().begin(), z.sizes().end() - 1);
   const std::vector<int64_t> flags(shape);
   shape.push_back(3);
@@ -272,11 +282,12 @@ std::tuple<Tensor, Tensor> lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, 
   const double *pA = Ac.const_data_ptr<double>(), *pAi = Aic.const_data_ptr<double>();
   const double *pz = zc.const_data_ptr<double>(), *pd = dc.const_data_ptr<double>(), *pb = bc.const_data_ptr<double>();
   const bool* pok = okc.const_data_ptr<bool>();
+  const double* pc = cc.const_data_ptr<double>();
   double* pvec = vec.mutable_data_ptr<double>();
   bool* pgood = good.mutable_data_ptr<bool>();
-#define RUNS(DD) runs<DD>(N, D, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift)
+#define RUNS(DD) runs<DD>(N, D, pA, pAi, pok, pc, pz, pd, pb, pvec, pgood, rtol, drift)
   switch (D) {  // the cart-pole's sizes unrolled, any other D at run time
-    case 16: runs_lockstep<16>(N, pA, pAi, pok, pz, pd, pb, pvec, pgood, rtol, drift); break;
+    case 16: runs_lockstep<16>(N, pA, pAi, pok, pc, pz, pd, pb, pvec, pgood, rtol, drift); break;
     case 15: RUNS(15); break;
     default: RUNS(0);
   }
@@ -286,8 +297,8 @@ std::tuple<Tensor, Tensor> lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, 
 }  // namespace
 
 STABLE_TORCH_LIBRARY(auv_torchrl, m) {
-  m.def("lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, Tensor z, Tensor d, Tensor b, float rtol, "
-        "float drift) -> (Tensor, Tensor)");
+  m.def("lstdq_sm_step(Tensor A, Tensor A_inv, Tensor inv_ok, Tensor inv_scale, Tensor z, Tensor d, Tensor b, "
+        "float rtol, float drift) -> (Tensor, Tensor)");
 }
 
 STABLE_TORCH_LIBRARY_IMPL(auv_torchrl, CPU, m) { m.impl("lstdq_sm_step", TORCH_BOX(&lstdq_sm_step)); }
@@ -343,16 +354,17 @@ def _ninja_on_path() -> None:
 _FAKE: list = []  # the fake impl, registered once per process
 
 
-def _fake(A, A_inv, inv_ok, z, d, b, rtol, drift):
+def _fake(A, A_inv, inv_ok, inv_scale, z, d, b, rtol, drift):
     """Shapes and dtypes of the op's outputs: the vectors ``[*B, 3, D]`` (u, v, tau) and good ``[*B]``."""
     return z.new_empty(*z.shape[:-1], 3, z.shape[-1]), inv_ok.new_empty(inv_ok.shape)
 
 
-def lstdq_sm_step(A, A_inv, inv_ok, z, d, b, rtol, drift):
-    """The fused Sherman-Morrison solve (see the module docstring) of one transition per run: A, A_inv
-    ``[*B, D, D]`` float64 before the transition's rank-one update, inv_ok ``[*B]`` bool, and the transition's
-    accumulated z, d = phi_hat - gamma phi_tilde and b ``[*B, D]`` float64. Returns (u = A^-1 z, v = A^-T d /
-    (1 + d^T A^-1 z), tau, good), so that (A + z d^T)^-1 = A^-1 - u v^T where the update is valid: the caller
+def lstdq_sm_step(A, A_inv, inv_ok, inv_scale, z, d, b, rtol, drift):
+    """The fused Sherman-Morrison solve (see the module docstring) of one transition per run: A and A_inv = c A^-1
+    ``[*B, D, D]`` float64 before the transition's rank-one update, inv_ok ``[*B]`` bool, inv_scale c ``[*B]``
+    float64 (positive where inv_ok), and the transition's accumulated z, d = phi_hat - gamma phi_tilde and b
+    ``[*B, D]`` float64. Returns (u = A_inv z, v = A_inv^T d / (c + d^T A_inv z), tau, good), so that
+    c (A + z d^T)^-1 = A_inv - u v^T where the update is valid: the caller
     writes both matrices (fused with the forgetting and the merge of a refactorised inverse, no copy of the op's).
     Checks shapes and dtypes (naming the argument) before calling the op."""
     B, D = z.shape[:-1], z.shape[-1]
@@ -360,6 +372,7 @@ def lstdq_sm_step(A, A_inv, inv_ok, z, d, b, rtol, drift):
         ("A", A, torch.float64, (*B, D, D)),
         ("A_inv", A_inv, torch.float64, (*B, D, D)),
         ("inv_ok", inv_ok, torch.bool, B),
+        ("inv_scale", inv_scale, torch.float64, B),
         ("z", z, torch.float64, (*B, D)),
         ("d", d, torch.float64, (*B, D)),
         ("b", b, torch.float64, (*B, D)),
@@ -372,6 +385,6 @@ def lstdq_sm_step(A, A_inv, inv_ok, z, d, b, rtol, drift):
             raise ValueError(f"{name}: expected shape {list(shape)}, got {list(x.shape)}")
         if x.device.type != "cpu":
             raise ValueError(f"{name}: the fused kernel is CPU only, got a tensor on {x.device}")
-    vec, good = torch.ops.auv_torchrl.lstdq_sm_step(A, A_inv, inv_ok, z, d, b, float(rtol), float(drift))
+    vec, good = torch.ops.auv_torchrl.lstdq_sm_step(A, A_inv, inv_ok, inv_scale, z, d, b, float(rtol), float(drift))
     u, v, tau = vec.unbind(-2)
     return u, v, tau, good

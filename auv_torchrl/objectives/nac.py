@@ -21,6 +21,9 @@ SOLVERS = ("ridge", "lu", SHERMAN_MORRISON)
 KERNELS = ("fused", "torch")
 MAINTAIN_EVERY = 1000
 """``NACLoss``'s default ``maintain_every``: transitions between refactorisations of the Sherman-Morrison inverse."""
+INV_SCALE_MIN = 2.0**-256
+"""``LSTDQ``'s Sherman-Morrison critic: a run whose ``inv_scale`` has fallen below this (after ~5600 forgettings by
+beta = 0.9 with no refactorisation) is refactorised, so that A_inv = inv_scale A^-1 cannot underflow."""
 FISHER_RATE_TABLE = 1 << 16
 """``NACLoss(max_kl=)``: the running Fisher's weights are tabulated where 1 / fisher_rate is at most this many."""
 
@@ -73,7 +76,7 @@ class LSTDQ(nn.Module):
       wrong in direction (tests/objectives/test_nac.py, 4-D truth).
     - ``"sherman_morrison"``: A^-1 b in O(D^2) per step from a kept inverse A^-1 per run (float64): each
       A <- A + z d^T of eq. 2.51 (d = phi_hat - gamma phi_tilde) updates it by the Sherman-Morrison formula,
-      the forgetting A <- beta A of eq. 2.53 by A^-1 <- A^-1 / beta, and tau = A^-1 b takes one step of
+      the forgetting A <- beta A of eq. 2.53 as A^-1 <- A^-1 / beta, and tau = A^-1 b takes one step of
       iterative refinement against A (still accumulated exactly as above), so w carries the inverse's
       rounding only squared. A run's inverse is refactorised from A by the ``"lu"`` factorisation when it
       is not valid (A numerically singular so far; until it is not, tau is the ``"lu"`` solve's), when an
@@ -82,17 +85,22 @@ class LSTDQ(nn.Module):
       by ``torch.cond``, so those O(D^3) steps are the rare ones. ``refactorise_every`` (``NACLoss``'s
       ``maintain_every``) rebuilds every run's inverse in that same branch once that many transitions have been
       accumulated since the last rebuild of all of them (at any fuse, after exactly that many); ``refactorise()``
-      does it at once, e.g. after writing A directly. Buffers ``A_inv``, ``inv_ok``,
-      ``refactors`` (in-step refactorisations per run) and ``since_refactorise`` (transitions since
-      ``refactorise()``) are in the state_dict; a checkpoint of another solver loads (the inverse is then
-      rebuilt from A at the next solve), and this one's loads into another solver.
+      does it at once, e.g. after writing A directly. The inverse is kept as ``A_inv`` = c A^-1 with a scale c per
+      run (``inv_scale``; ``inverse()`` gives A^-1): the forgetting is then c <- beta c, one product per run instead
+      of a division per element of A^-1, and the Sherman-Morrison update of c A^-1 is the same formula with
+      denominator c + d^T (c A^-1) z; tau divides by c. A refactorisation sets c = 1; a run whose c falls below
+      ``INV_SCALE_MIN`` is refactorised (no underflow). z, A, b are the statistics of eqs. 2.50-2.53 themselves.
+      Buffers ``A_inv``, ``inv_ok``, ``inv_scale``, ``refactors`` (in-step refactorisations per run) and
+      ``since_refactorise`` (transitions since ``refactorise()``) are in the state_dict; a checkpoint of another
+      solver loads (the inverse is then rebuilt from A at the next solve), one without ``inv_scale`` (its A_inv is
+      A^-1) loads with c = 1, and this one's loads into another solver.
 
     ``kernel`` (``"sherman_morrison"`` only): how ``step`` does the O(D^2) part of a transition (the rank-one update
     of A^-1 with its denominator test, the refined tau with its drift test). ``"fused"`` (the default where it
     applies: float64 statistics on the CPU): one C++ op, ``_lstdq_kernel``, that does it per run in one pass and
-    returns vectors only (u, v of the update A^-1 - u v^T, tau, good); z, b and A are accumulated by the same torch
-    ops as ``"torch"``'s, and A, A^-1 are written once per step, in the pass that also forgets them (2.53) and
-    merges a refactorised inverse. ``"torch"``: the same arithmetic as batched torch ops (the reference; always used
+    returns vectors only (u, v of the update A_inv - u v^T, tau, good); z, b and A are accumulated by the same torch
+    ops as ``"torch"``'s, and A, A_inv are written once per step, in the pass that forgets A (2.53) and merges a
+    refactorised inverse. ``"torch"``: the same arithmetic as batched torch ops (the reference; always used
     by ``accumulate`` and ``solve`` called apart, and on other devices). Both take the same decisions and agree to
     rounding (the reductions' summation order). Where the op cannot be built (no C++ compiler) ``"fused"`` warns
     once and is ``"torch"``.
@@ -168,6 +176,7 @@ class LSTDQ(nn.Module):
         if solver == SHERMAN_MORRISON:
             self.register_buffer("A_inv", torch.zeros(*B, D, D, dtype=torch.float64))
             self.register_buffer("inv_ok", torch.zeros(B, dtype=torch.bool))
+            self.register_buffer("inv_scale", torch.ones(B, dtype=torch.float64))  # A_inv = inv_scale A^-1
             self.register_buffer("refactors", torch.zeros(B, dtype=torch.long))  # in-step refactorisations, per run
             self.register_buffer("since_refactorise", torch.zeros((), dtype=torch.long))  # updates since refactorise()
 
@@ -177,12 +186,15 @@ class LSTDQ(nn.Module):
     def reset(self) -> None:
         for t in (self.z, self.A, self.b, self.w_prev, *self._sm_state()):
             t.zero_()
+        if self.solver == SHERMAN_MORRISON:
+            self.inv_scale.fill_(1.0)
 
-    _SM_BUFFERS = ("A_inv", "inv_ok", "refactors", "since_refactorise")
+    _SM_BUFFERS = ("A_inv", "inv_ok", "inv_scale", "refactors", "since_refactorise")
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         """The Sherman-Morrison buffers are derived from A: a learner of another solver drops them, one missing
-        them (a ``"lu"`` checkpoint) starts with an invalid inverse, which its next solve rebuilds from A."""
+        them (a ``"lu"`` checkpoint) starts with an invalid inverse, which its next solve rebuilds from A; a
+        checkpoint without ``inv_scale`` (its ``A_inv`` is A^-1 itself) loads with inv_scale = 1."""
         saved = [prefix + name for name in self._SM_BUFFERS if prefix + name in state_dict]
         if self.solver != SHERMAN_MORRISON:
             for key in saved:
@@ -190,6 +202,8 @@ class LSTDQ(nn.Module):
         elif not saved and prefix + "A" in state_dict:
             for name in self._SM_BUFFERS:
                 state_dict[prefix + name] = torch.zeros_like(getattr(self, name))
+        if self.solver == SHERMAN_MORRISON and prefix + "A" in state_dict:
+            state_dict.setdefault(prefix + "inv_scale", torch.ones_like(self.inv_scale))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _fused(self) -> bool:
@@ -205,19 +219,26 @@ class LSTDQ(nn.Module):
         inv, ok = self._lu_inverse(*self._factor(self.A.to(torch.float64)))
         self.A_inv.copy_(inv)
         self.inv_ok.copy_(ok)
+        self.inv_scale.fill_(1.0)
         self.since_refactorise.zero_()
 
+    def inverse(self) -> torch.Tensor:
+        """Sherman-Morrison: the kept A^-1 ``[*B, D, D]`` (float64), ``A_inv / inv_scale``; meaningful where
+        ``inv_ok``."""
+        return self.A_inv / self.inv_scale[..., None, None]
+
     def _rank_one(self, z: torch.Tensor, d: torch.Tensor) -> None:
-        """A^-1 <- (A + z d^T)^-1 = A^-1 - A^-1 z d^T A^-1 / (1 + d^T A^-1 z) (Sherman-Morrison), O(D^2) per run.
-        Where the denominator is tiny relative to its terms, |1 + s| <= sm_rtol (1 + |s|) with s = d^T A^-1 z
-        (A + z d^T nearly singular: the update would amplify rounding), the inverse is marked invalid instead
-        and ``solve`` refactorises it from the updated A."""
-        Ai = self.A_inv
+        """A^-1 <- (A + z d^T)^-1 = A^-1 - A^-1 z d^T A^-1 / (1 + d^T A^-1 z) (Sherman-Morrison), O(D^2) per run,
+        on the kept M = c A^-1: M <- M - M z d^T M / (c + d^T M z) (the same formula times c). Where the
+        denominator is tiny relative to its terms, |1 + s| <= sm_rtol (1 + |s|) with s = d^T A^-1 z (A + z d^T
+        nearly singular: the update would amplify rounding), the inverse is marked invalid instead and ``solve``
+        refactorises it from the updated A."""
+        Ai, c = self.A_inv, self.inv_scale
         u = _matvec(Ai, z)
         v = _matvec(Ai.transpose(-2, -1), d)  # (not .mT: a compiled while_loop cannot lift it)
-        s = (d * u).sum(-1)
-        den = 1.0 + s
-        ok = self.inv_ok & (den.abs() > self.sm_rtol * (1.0 + s.abs())) & torch.isfinite(den)
+        s = (d * u).sum(-1)  # c d^T A^-1 z
+        den = c + s
+        ok = self.inv_ok & (c > 0) & (den.abs() > self.sm_rtol * (c + s.abs())) & torch.isfinite(den)
         Ai.sub_(u.unsqueeze(-1) * (v / torch.where(ok, den, 1.0).unsqueeze(-1)).unsqueeze(-2))
         self.inv_ok.copy_(ok)
         self.since_refactorise.add_(1)
@@ -276,9 +297,9 @@ class LSTDQ(nn.Module):
         (correction |A^-1 (b - A tau)| > sm_drift |tau|) are refactorised from A (``_refactored``) in the same
         graph: ``torch.cond`` runs that O(D^3) branch only on the steps where some run needs it."""
         A, b = self.A.to(torch.float64), self.b.to(torch.float64)
-        Ai = self.A_inv
-        tau = _matvec(Ai, b)
-        delta = _matvec(Ai, b - _matvec(A, tau))
+        Ai, c = self.A_inv, self.inv_scale.unsqueeze(-1)  # A^-1 = Ai / c
+        tau = _matvec(Ai, b) / c
+        delta = _matvec(Ai, b - _matvec(A, tau)) / c
         tau = tau + delta
         good = self.inv_ok & torch.isfinite(tau).all(-1) & (delta.norm(dim=-1) <= self.sm_drift * tau.norm(dim=-1))
         return self._settle(A, b, tau, good)
@@ -288,15 +309,16 @@ class LSTDQ(nn.Module):
         every run when the periodic refactorisation is due, get a fresh inverse (``torch.cond``); returns tau.
         ``rank_one`` (z, d, u, v), the fused op's step: A is still the statistics before A <- A + z d^T (which the
         refactorisation branch applies itself, so that A + z d^T is no buffer of its own) and the kept inverse is
-        A^-1 - u v^T, written in the same pass as the merge."""
+        A_inv - u v^T, written in the same pass as the merge. A run's fresh inverse has ``inv_scale`` 1; a run
+        whose ``inv_scale`` is below ``INV_SCALE_MIN`` is refactorised."""
         Ai, extra = self.A_inv, ()
         if rank_one is not None:
             z, d, u, v = rank_one
             Ai, extra = Ai - u.unsqueeze(-1) * v.unsqueeze(-2), (z, d)
-        keep = good  # the runs whose inverse is kept
+        keep = good & (self.inv_scale >= INV_SCALE_MIN)  # the runs whose inverse is kept
         if self.refactorise_every is not None:  # the periodic refactorisation, in the same branch
             due = self.since_refactorise >= self.refactorise_every
-            keep = good & ~due
+            keep = keep & ~due
             self.since_refactorise.masked_fill_(due, 0)
         operands = (A, b, tau, good, keep, *extra)
         if torch.compiler.is_compiling():
@@ -311,6 +333,7 @@ class LSTDQ(nn.Module):
                 self.A_inv.copy_(Ai)
         self.refactors.add_(~good)
         self.inv_ok.copy_(ok)
+        self.inv_scale.masked_fill_(~keep, 1.0)
         return tau.to(self.z.dtype)
 
     def _refactored(self, A, b, tau, good, keep, z=None, d=None):
@@ -378,13 +401,14 @@ class LSTDQ(nn.Module):
         return angle, stepped
 
     def forget(self, stepped: torch.Tensor) -> None:
-        """Eq. 2.53 where ``stepped [*B]``: z, A, b <- beta z, beta A, beta b (and A^-1 <- A^-1 / beta)."""
+        """Eq. 2.53 where ``stepped [*B]``: z, A, b <- beta z, beta A, beta b (and A^-1 <- A^-1 / beta, as
+        inv_scale <- beta inv_scale: A_inv itself is unchanged)."""
         forget = torch.where(stepped, self.beta, 1.0).to(self.z.dtype)
         self.z.mul_(forget.unsqueeze(-1))
         self.A.mul_(forget[..., None, None])
         self.b.mul_(forget.unsqueeze(-1))
-        if self.solver == SHERMAN_MORRISON:  # (beta A)^-1 = A^-1 / beta
-            self.A_inv.div_(forget[..., None, None].to(self.A_inv))
+        if self.solver == SHERMAN_MORRISON:  # (beta A)^-1 = A^-1 / beta = A_inv / (beta inv_scale)
+            self.inv_scale.mul_(forget.to(self.inv_scale))
 
     def step(self, phi, phi_next, score, reward, terminal, start, noise=None) -> dict[str, torch.Tensor]:
         """Algorithm 10's critic for one transition per run: accumulate, solve, gate. Returns v, w, angle, stepped."""
@@ -392,7 +416,7 @@ class LSTDQ(nn.Module):
             phi_hat, d, reward = self._features(phi, phi_next, score, reward, terminal, noise)
             self._trace(phi_hat, reward, start)
             u, v, tau, good = _lstdq_kernel.lstdq_sm_step(
-                self.A, self.A_inv, self.inv_ok, self.z, d, self.b, self.sm_rtol, self.sm_drift
+                self.A, self.A_inv, self.inv_ok, self.inv_scale, self.z, d, self.b, self.sm_rtol, self.sm_drift
             )
             self.since_refactorise.add_(1)
             tau = self._settle(self.A, self.b, tau, good, (self.z, d, u, v))

@@ -129,12 +129,15 @@ def test_compiled_fused_step_is_one_graph_and_the_eager_one():
 
 
 def op_inputs(n=4, D=5):
-    """(A, A_inv = A^-1, inv_ok, z, d, b, rtol, drift) of a well-conditioned A (the op loaded first)."""
+    """(A, A_inv = c A^-1, inv_ok, inv_scale c, z, d, b, rtol, drift) of a well-conditioned A and scales c from
+    1e-3 to 8 (the op loaded first)."""
     assert _lstdq_kernel.available()
     g = torch.Generator().manual_seed(1)
     r = lambda *s: torch.randn(*s, dtype=torch.float64, generator=g)
     A = r(n, D, D) + 3 * torch.eye(D, dtype=torch.float64)
-    return [A, torch.linalg.inv(A), torch.ones(n, dtype=torch.bool), r(n, D), r(n, D), r(n, D), 1e-6, 1e-4]
+    c = torch.logspace(-3, 0.9, n, dtype=torch.float64)
+    Ai = c[:, None, None] * torch.linalg.inv(A)
+    return [A, Ai, torch.ones(n, dtype=torch.bool), c, r(n, D), r(n, D), r(n, D), 1e-6, 1e-4]
 
 
 def test_the_op_passes_opcheck_and_its_fake_impl_has_the_real_shapes():
@@ -153,25 +156,28 @@ def test_the_op_passes_opcheck_and_its_fake_impl_has_the_real_shapes():
 
 @pytest.mark.parametrize("n, D", [(4, 5), (5, 16)])
 def test_the_op_is_the_formula_on_one_transition(n, D):
-    """Against the definitions directly (here A_inv = A^-1): A^-1 - u v^T = (A + z d^T)^-1, tau = (A + z d^T)^-1 b,
-    u = A^-1 z. D = 16 is the op's unrolled row-major case (runs in lockstep pairs; n odd: the last run alone)."""
-    A, Ai, ok, z, d, b, rtol, drift = op_inputs(n, D)
+    """Against the definitions directly (A_inv = c A^-1): A_inv - u v^T = c (A + z d^T)^-1, tau = (A + z d^T)^-1 b,
+    u = c A^-1 z. D = 16 is the op's unrolled row-major case (runs in lockstep pairs; n odd: the last run alone)."""
+    A, Ai, ok, c, z, d, b, rtol, drift = op_inputs(n, D)
     u, v, tau, good = _lstdq_kernel.lstdq_sm_step(*op_inputs(n, D))
     A1 = A + z[:, :, None] * d[:, None, :]
-    torch.testing.assert_close(Ai - u[:, :, None] * v[:, None, :], torch.linalg.inv(A1), rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(u, torch.linalg.solve(A, z), rtol=1e-12, atol=1e-12)
+    c3 = c[:, None, None]
+    torch.testing.assert_close((Ai - u[:, :, None] * v[:, None, :]) / c3, torch.linalg.inv(A1), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(u / c[:, None], torch.linalg.solve(A, z), rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(tau, torch.linalg.solve(A1, b), rtol=1e-12, atol=1e-12)
     assert bool(good.all())
 
 
 @pytest.mark.parametrize("D", [5, 16])
 def test_an_invalid_inverse_is_not_good(D):
-    """inv_ok False (A^-1 not valid yet) or a tiny denominator 1 + d^T A^-1 z: good is False for that run only."""
-    A, Ai, ok, z, d, b, rtol, drift = op_inputs(4, D)
+    """inv_ok False (A^-1 not valid yet), a tiny denominator 1 + d^T A^-1 z, or a zero inv_scale: good is False for
+    that run only."""
+    A, Ai, ok, c, z, d, b, rtol, drift = op_inputs(5, D)
     ok[1] = False
     d[2] = -d[2] / float(d[2] @ torch.linalg.solve(A[2], z[2]))  # d^T A^-1 z = -1: A + z d^T singular
-    *_, good = _lstdq_kernel.lstdq_sm_step(A, Ai, ok, z, d, b, rtol, drift)
-    assert good.tolist() == [True, False, False, True]
+    c[4] = 0.0
+    *_, good = _lstdq_kernel.lstdq_sm_step(A, Ai, ok, c, z, d, b, rtol, drift)
+    assert good.tolist() == [True, False, False, True, False]
 
 
 @pytest.mark.parametrize(
@@ -180,8 +186,10 @@ def test_an_invalid_inverse_is_not_good(D):
         (0, lambda x: x.float(), TypeError, "A"),
         (1, lambda x: x[:, :-1], ValueError, "A_inv"),
         (2, lambda x: x.long(), TypeError, "inv_ok"),
-        (4, lambda x: x[:-1], ValueError, "d"),
-        (5, lambda x: x.float(), TypeError, "b"),
+        (3, lambda x: x.float(), TypeError, "inv_scale"),
+        (3, lambda x: x[:-1], ValueError, "inv_scale"),
+        (5, lambda x: x[:-1], ValueError, "d"),
+        (6, lambda x: x.float(), TypeError, "b"),
     ],
 )
 def test_bad_inputs_raise_naming_the_argument(index, bad, error, name):

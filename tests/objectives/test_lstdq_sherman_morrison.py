@@ -91,30 +91,31 @@ def test_until_the_inverse_exists_the_solve_is_the_lu_solve_bit_for_bit():
 
 
 def test_forgetting_divides_the_inverse_by_beta_only_where_the_actor_stepped():
-    """Eq. 2.53 through gate: where the angle test passes, A <- beta A and the kept inverse stays A^-1."""
+    """Eq. 2.53 through gate: where the angle test passes, A <- beta A and the kept inverse stays A^-1, by its scale
+    alone (inv_scale <- beta inv_scale, A_inv untouched)."""
     n = 8
     core = LSTDQ(11, 5, (n,), beta=0.5, epsilon=math.pi, solver=SM)  # epsilon = pi: every nonzero w steps
     data = cartpole_transitions(n, 0.5 * references.cartpole_lqr()[0])
     stepped_any = False
     for _ in range(120):
         x = next(data)
-        A_before, inv_before = core.A.clone(), core.A_inv.clone()
         core.accumulate(*x)
         _, w = core.solve()
-        A_acc, inv_acc = core.A.clone(), core.A_inv.clone()
+        A_acc, kept_acc, scale_acc, inv_acc = core.A.clone(), core.A_inv.clone(), core.inv_scale.clone(), core.inverse()
         _, stepped = core.gate(w)
         stepped_any |= bool(stepped.any())
         s = stepped[:, None, None]
         torch.testing.assert_close(core.A, torch.where(s, 0.5 * A_acc, A_acc), rtol=0, atol=0)
-        torch.testing.assert_close(core.A_inv, torch.where(s, inv_acc / 0.5, inv_acc), rtol=0, atol=0)
-        del A_before, inv_before
+        assert torch.equal(core.A_inv, kept_acc)
+        assert torch.equal(core.inv_scale, torch.where(stepped, 0.5 * scale_acc, scale_acc))
+        torch.testing.assert_close(core.inverse(), torch.where(s, inv_acc / 0.5, inv_acc), rtol=0, atol=0)
     assert stepped_any
     eye = torch.eye(16, dtype=torch.float64).expand(n, 16, 16)
     fresh = LSTDQ(11, 5, (n,), solver=SM)
     fresh.A.copy_(core.A)
     fresh.refactorise()
     # the kept inverse is the inverse of the forgotten A, as accurately as a fresh factorisation
-    err_kept = (core.A_inv @ core.A - eye).abs().amax((-2, -1))
+    err_kept = (core.inverse() @ core.A - eye).abs().amax((-2, -1))
     err_fresh = (fresh.A_inv @ core.A - eye).abs().amax((-2, -1))
     assert bool((err_kept <= 100 * err_fresh + 1e-9).all())
 
@@ -157,6 +158,7 @@ def test_a_tiny_denominator_refactorises_from_A(gap):
         assert not bool(core.inv_ok.any()) and float(v.abs().sum() + w.abs().sum()) == 0.0
     else:
         assert bool(core.inv_ok.all())
+        assert float(core.inv_scale) == 1.0  # a fresh inverse
         torch.testing.assert_close(core.A_inv[0], torch.diag(torch.tensor([1 / gap, 1.0], dtype=torch.float64)))
         torch.testing.assert_close(v[0], torch.tensor([1.0 / gap], dtype=torch.float64))  # b = z r = [1, 0]
 
@@ -207,7 +209,8 @@ def test_state_dict_round_trip_keeps_the_inverse_and_loads_across_solvers():
     runner.run(until_step=150)
     td = runner.last_step
     state = runner_loss.state_dict()
-    assert {"lstdq.A_inv", "lstdq.inv_ok", "lstdq.refactors", "lstdq.since_refactorise"} <= set(state)
+    assert {"lstdq.A_inv", "lstdq.inv_ok", "lstdq.inv_scale", "lstdq.refactors", "lstdq.since_refactorise"} <= set(state)
+    assert bool((runner_loss.lstdq.inv_scale < 1).any())  # the actors stepped: the kept inverse is scaled
     buf = io.BytesIO()
     torch.save(state, buf)
     buf.seek(0)
@@ -226,6 +229,52 @@ def test_state_dict_round_trip_keeps_the_inverse_and_loads_across_solvers():
     sm.load_state_dict(lu.state_dict())  # rebuilt at the next solve
     assert not bool(sm.lstdq.inv_ok.any())
     torch.testing.assert_close(sm(td)["w"], lu(td)["w"], rtol=0, atol=0)
+
+
+def test_a_checkpoint_without_the_inverse_scale_loads_with_scale_one():
+    """A checkpoint whose A_inv is A^-1 itself (no ``inv_scale``, the layout before it) loads with inv_scale = 1 and
+    continues as the learner it was saved from: the same kept inverse, the same decisions, w to rounding (1e-15
+    cond(A): the two forms of the inverse round apart)."""
+    n = 4
+    loss = nac(n)
+    learner = Learner(loss.actor_network, loss, torch.optim.SGD(loss.online_parameters(), lr=0.01))
+    runner = BatchedRunner(CartPoleEnv(), learner, runs=n, episodes=5, metrics="return")
+    runner.run(until_step=150)
+    assert bool((loss.lstdq.inv_scale < 1).all())
+    old = loss.state_dict()
+    old["lstdq.A_inv"] = loss.lstdq.inverse()
+    del old["lstdq.inv_scale"]
+    twin = nac(n)
+    twin.load_state_dict(old)
+    assert torch.equal(twin.lstdq.inv_scale, torch.ones(n, dtype=torch.float64))
+    assert torch.equal(twin.lstdq.inverse(), loss.lstdq.inverse())
+    a, b = loss(runner.last_step), twin(runner.last_step)
+    assert torch.equal(a["stepped"], b["stepped"])
+    assert rel(b["w"], a["w"]) <= 1e-15 * float(torch.linalg.cond(loss.lstdq.A).max())
+
+
+@pytest.mark.parametrize("kernel", ["fused", "torch"])
+def test_the_inverse_scale_cannot_underflow(kernel):
+    """beta = 0.5 and every nonzero w stepping, no periodic refactorisation: inv_scale alone would reach 2^-590
+    (float64's smallest normal is 2^-1022; the kept inverse's entries scale with it); the runs whose scale falls
+    below INV_SCALE_MIN = 2^-256 are refactorised instead (scale 1), so it stays >= INV_SCALE_MIN beta, and w stays
+    the LU solve's of the same statistics."""
+    from auv_torchrl.objectives.nac import INV_SCALE_MIN
+    from tests.objectives.test_lstdq_kernel import synthetic
+
+    n, beta = 6, 0.5
+    sm = LSTDQ(6, 3, (n,), beta=beta, epsilon=math.pi, solver=SM, kernel=kernel)
+    lu = LSTDQ(6, 3, (n,), beta=beta, epsilon=math.pi, solver="lu")
+    lowest, worst, stepped = 1.0, 0.0, 0
+    for t, x in enumerate(synthetic(n, 6, 3, 600, episode=1000)):
+        a, b = sm.step(*x), lu.step(*x)
+        assert torch.equal(a["stepped"], b["stepped"])
+        stepped += int(b["stepped"].sum())
+        lowest = min(lowest, float(sm.inv_scale.min()))
+        if t >= 30:
+            worst = max(worst, rel(a["w"], b["w"]))
+    assert stepped >= n * 590 and INV_SCALE_MIN * beta <= lowest < 2.0**-250
+    assert worst <= 1e-9
 
 
 def test_maintain_every_is_the_steps_own_refactorisation_interval():
