@@ -6,8 +6,9 @@ M = c A^-1 (``LSTDQ.A_inv``, ``inv_scale`` c) before the transition and its accu
 Morrison update of M for A + z d^T with its tiny-denominator test, and tau = (A + z d^T)^-1 b with one step of
 iterative refinement and the drift test. It returns vectors only (u, v with c (A + z d^T)^-1 = M - u v^T, tau,
 good): the new matrices stay in L1, and the caller writes A and M itself in the pass that forgets A (eq. 2.53) and
-merges a refactorised inverse, so no D x D output is allocated and copied per step. The op is functional (torch 2.13 cannot functionalise a mutating custom
-op inside a ``while_loop`` body). The trace and b, the refactorisation branch and the angle gate stay in torch.
+merges a refactorised inverse, so no D x D output is allocated and copied per step. The op is functional (torch
+2.13 cannot functionalise a mutating custom op inside a ``while_loop`` body). The trace and b, the refactorisation
+branch and the angle gate stay in torch.
 
 The op is C++ (float64, CPU), built on first use by ``torch.utils.cpp_extension.load`` into the torch extensions
 directory (cached there; rebuilt only when the source changes) and registered through torch's stable C++ API

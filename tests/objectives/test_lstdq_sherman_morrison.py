@@ -209,7 +209,8 @@ def test_state_dict_round_trip_keeps_the_inverse_and_loads_across_solvers():
     runner.run(until_step=150)
     td = runner.last_step
     state = runner_loss.state_dict()
-    assert {"lstdq.A_inv", "lstdq.inv_ok", "lstdq.inv_scale", "lstdq.refactors", "lstdq.since_refactorise"} <= set(state)
+    kept = ("A_inv", "inv_ok", "inv_scale", "refactors", "since_refactorise")
+    assert {f"lstdq.{name}" for name in kept} <= set(state)
     assert bool((runner_loss.lstdq.inv_scale < 1).any())  # the actors stepped: the kept inverse is scaled
     buf = io.BytesIO()
     torch.save(state, buf)
