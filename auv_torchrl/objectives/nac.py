@@ -411,7 +411,10 @@ class LSTDQ(nn.Module):
             self.inv_scale.mul_(forget.to(self.inv_scale))
 
     def step(self, phi, phi_next, score, reward, terminal, start, noise=None) -> dict[str, torch.Tensor]:
-        """Algorithm 10's critic for one transition per run: accumulate, solve, gate. Returns v, w, angle, stepped."""
+        """Algorithm 10's critic for one transition per run: accumulate, solve, gate. Returns v, w, angle, stepped,
+        and score, the transition's score in the statistics' dtype (fused: read from d = phi_hat - gamma phi_tilde,
+        whose actor part is phi_hat's, so that a compiled caller reads the float64 buffer the op reads instead of
+        converting the score again)."""
         if self._fused():
             phi_hat, d, reward = self._features(phi, phi_next, score, reward, terminal, noise)
             self._trace(phi_hat, reward, start)
@@ -422,11 +425,13 @@ class LSTDQ(nn.Module):
             tau = self._settle(self.A, self.b, tau, good, (self.z, d, u, v))
             self._add_to_A(d)  # after the op and the branch, which read A before it
             v, w = tau[..., : self.n_critic], tau[..., self.n_critic : self.n_critic + self.n_actor]
+            score = d[..., self.n_critic : self.n_critic + self.n_actor]  # (phi_tilde is 0 there: d is phi_hat)
         else:
             self.accumulate(phi, phi_next, score, reward, terminal, start, noise)
             v, w = self.solve()
+            score = score.to(self.z.dtype)
         angle, stepped = self.gate(w)
-        return {"v": v, "w": w, "angle": angle, "stepped": stepped}
+        return {"v": v, "w": w, "angle": angle, "stepped": stepped, "score": score}
 
 
 def _action_size(actor: nn.Module) -> int:
@@ -684,7 +689,7 @@ class NACLoss(EpisodicLoss):
         self.episode_ended.copy_(done)
         self.actor_steps.add_(out["stepped"])
         if self.max_kl is not None:  # the KL cap of the step (max_kl): alpha w -> alpha w scale
-            out["scale"] = self._kl_scale(score.detach(), out["w"], out["stepped"])
+            out["scale"] = self._kl_scale(out["score"], out["w"], out["stepped"])
         return out
 
     def _noise(self, td: TensorDictBase) -> torch.Tensor:
