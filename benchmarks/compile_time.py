@@ -3,12 +3,14 @@
     python benchmarks/compile_time.py                          # every case, each in a fresh process and caches
     python benchmarks/compile_time.py --cases cartpole/gpomdp --config compile_threads=1
                                                                # one inductor setting changed (candidates)
-    python benchmarks/compile_time.py --warm-headers           # keep the machine's precompiled headers
+    python benchmarks/compile_time.py --warm-headers           # keep the machine's precompiled headers and
+                                                               # vec-ISA record (auv_torchrl._inductor)
 
 Each case runs in its own process with fresh inductor and extension caches (``TORCHINDUCTOR_CACHE_DIR``,
 ``TORCH_EXTENSIONS_DIR``) and, unless ``--warm-headers``, a fresh ``TMPDIR``: inductor keeps its precompiled headers
 (the C++ wrapper's and the kernels' prefix, ~150 MB each) under the temporary folder whatever its cache folder, so
-without it a "cold" compile reuses the headers of an earlier one. The learner is built by its recipe's own
+without it a "cold" compile reuses the headers of an earlier one (and the library's record of inductor's vec-ISA
+probes, kept there too: ``auv_torchrl._inductor``). The learner is built by its recipe's own
 ``make_env`` / ``make_runner`` at the full (library) preset, and ``BatchedRunner.run`` steps it: the first call
 (``until_step=fuse``: the compile and one call's steps), then ``--calls`` more calls, whose median is the steady
 time of one call; ``compile_s`` = first call - steady call. The phases come from dynamo's
@@ -85,6 +87,8 @@ def _child(case: str, calls: int, config: dict) -> dict:
         runner.run(until_step=runner.step_count + runner.fuse)
         times.append(time.perf_counter() - t0)
     steady = sorted(times)[len(times) // 2]
+    from auv_torchrl._inductor import inductor_options
+
     phases = {}
     for name, values in dynamo_utils.compilation_time_metrics.items():
         phases[name] = float(sum(values))
@@ -98,6 +102,7 @@ def _child(case: str, calls: int, config: dict) -> dict:
         "phases_s": phases,
         "builds": builds,
         "config": config,
+        "library_options": inductor_options(),  # what the runner added to its inductor patch (the ISA record)
     }
 
 

@@ -245,7 +245,9 @@ def compile_tensor_fn(fn, args, what: str = "compile_tensor_fn"):
                 _allow_non_fake_inputs=True,
             )(*args)
         _inline_scalar_constants(graph)
-        with inductor_config.patch(cpp_wrapper=True):
+        from auv_torchrl._inductor import inductor_options
+
+        with inductor_config.patch(cpp_wrapper=True, **inductor_options()):
             compiled = compile_fx_inner(graph, list(args), cpp_wrapper=True, is_inference=True)
         return lambda *a: compiled(list(a))
     except Exception as error:  # pragma: no cover - depends on the torch version

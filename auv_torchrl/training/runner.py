@@ -563,9 +563,14 @@ class BatchedRunner:
             import torch._dynamo.config as dynamo_config
             import torch._inductor.config as inductor_config
 
+            from .._inductor import inductor_options
+
             # the C++ wrapper (the loop, its conds, the kernel calls) built apart from the kernels, at -O1: a cold
-            # compile of a big learner's graph takes a third of the time, and the kernels are the same
-            wrapper.enter_context(inductor_config.patch(cpp_wrapper=True, cpp_wrapper_build_separate=True))
+            # compile of a big learner's graph takes a third of the time, and the kernels are the same; the
+            # vec-ISA probes skipped where this machine is known to pass them (inductor_options)
+            wrapper.enter_context(
+                inductor_config.patch(cpp_wrapper=True, cpp_wrapper_build_separate=True, **inductor_options())
+            )
             # every runner of a process (a recipe's learners, a sweep worker's trials) compiles the same code
             # object with its own shapes: past dynamo's recompile limit (8) it would silently run eager
             wrapper.enter_context(
