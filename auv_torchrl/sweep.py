@@ -250,6 +250,10 @@ def plan(sweep: Sweep) -> tuple[Path, list[dict]]:
             )
     if not sweep.seeds:
         raise ValueError("seeds: give at least one seed")
+    if "jobs" in kinds and ("jobs" in sweep.params or any(a.split("=")[0] == "--jobs" for a in sweep.recipe_args)):
+        # the trials fill the CPUs side by side, and a recipe loaded by path in a Ray worker cannot spawn learner
+        # processes that import its builders (training.parallel): each trial steps its learners in turn
+        raise ValueError("jobs: a sweep's trials step their learners one after another (--jobs 1); do not set it")
     out = Path(sweep.out)
     trials = []
     for i, config in enumerate(configurations(sweep, kinds)):
@@ -259,6 +263,8 @@ def plan(sweep: Sweep) -> tuple[Path, list[dict]]:
             argv = [*sweep.recipe_args, *values, "--seed", str(seed), "--out", str((out / "trials" / tid).resolve())]
             if "progress" in kinds:
                 argv.append("--no-progress")
+            if "jobs" in kinds:  # (checked above: neither a param nor a recipe argument)
+                argv += ["--jobs", "1"]
             try:
                 with _quiet_argparse():
                     mod.parse_args(mod.Args, argv)

@@ -87,6 +87,19 @@ def test_command_line_and_bad_sweeps(tmp_path):
         sw.plan(sw.Sweep("cartpole", {"runs": ["many"]}, out=str(tmp_path)))
 
 
+def test_sweep_trials_step_their_learners_in_turn(tmp_path):
+    # a trial's recipe is loaded by path in a Ray worker: its learners cannot spawn processes of their own
+    _, trials = sw.plan(sw.Sweep("cartpole", {"runs": [3, 4]}, out=str(tmp_path)))
+    assert all(t["argv"][-2:] == ["--jobs", "1"] for t in trials)
+    for spec in (
+        sw.Sweep("cartpole", {"jobs": [1, 2]}, out=str(tmp_path)),
+        sw.Sweep("cartpole", {"runs": [3]}, recipe_args=["--jobs", "2"], out=str(tmp_path)),
+        sw.Sweep("cartpole", {"runs": [3]}, recipe_args=["--jobs=2"], out=str(tmp_path)),
+    ):
+        with pytest.raises(ValueError, match="jobs: a sweep's trials step their learners one after another"):
+            sw.plan(spec)
+
+
 @pytest.fixture(scope="module")
 def cartpole_sweep(tmp_path_factory):
     """A 2 x 2 sweep (two GPOMDP learning rates x two seeds) of a tiny cart-pole preset on a local Ray."""
