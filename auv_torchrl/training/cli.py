@@ -120,6 +120,11 @@ def recipe_logger(args, exp_name: str):
     return make_logger(getattr(args, LOG, "none"), Path(args.out) / "logs", exp_name)
 
 
+def checkpoint_path(args, name: str) -> Path:
+    """Where a recipe's learner ``name`` checkpoints: ``args.out/checkpoints/NAME.pt``."""
+    return Path(args.out) / "checkpoints" / f"{name}.pt"
+
+
 def run_learner(runner, args, name: str, label: str | None = None, progress: bool | None = None):
     """``runner.run`` as a recipe runs its learner ``name``: checkpoint ``args.out/checkpoints/NAME.pt`` every
     ``args.checkpoint_every`` steps, ``--resume``, a tqdm bar labelled ``label`` (default ``name``) when
@@ -127,7 +132,7 @@ def run_learner(runner, args, name: str, label: str | None = None, progress: boo
     A recipe's independent learners side by side: ``parallel.run_learners``."""
     progress = args.progress if progress is None else progress
     return runner.run(
-        checkpoint=Path(args.out) / "checkpoints" / f"{name}.pt",
+        checkpoint=checkpoint_path(args, name),
         checkpoint_every=args.checkpoint_every,
         resume=args.resume,
         progress=(label or name) if progress else False,

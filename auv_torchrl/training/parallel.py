@@ -21,13 +21,12 @@ import threading
 import traceback
 from collections.abc import Callable, Mapping, Sequence
 from multiprocessing.connection import wait
-from pathlib import Path
 from typing import NamedTuple
 
 import torch
 from tqdm import tqdm
 
-from auv_torchrl.training.cli import run_learner
+from auv_torchrl.training.cli import checkpoint_path, run_learner
 from auv_torchrl.training.runner import BatchedRunner, RunResult
 
 
@@ -62,10 +61,6 @@ def _build(make_runner: Callable, make_env: Callable, args, name: str) -> Batche
     return make_runner(args, name, make_env(args, name))
 
 
-def _checkpoint(args, name: str) -> Path:
-    return Path(args.out) / "checkpoints" / f"{name}.pt"
-
-
 def _work(conn, make_runner, make_env, args, name: str, checkpoint: str, label: str) -> None:
     """A worker process: learner ``name`` on one torch thread, checkpointing and resuming as ``run_learner`` does;
     sends ``(stepping seconds, batched steps)`` when done, else the traceback's text."""
@@ -88,7 +83,7 @@ def load_finished(
     ``name``) under ``args.out/checkpoints``: ``run`` up to the loaded step, so it takes no step and compiles
     nothing."""
     runner = _build(make_runner, make_env, args, name)
-    runner.load(_checkpoint(args, checkpoint or name))
+    runner.load(checkpoint_path(args, checkpoint or name))
     return Finished(runner, runner.run(until_step=runner.step_count))
 
 
